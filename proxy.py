@@ -1,0 +1,90 @@
+"""The touch-aware proxy Phi (paper Sec. 4.5, App. B) and what is built from it.
+
+Phi maps two tactile mosaics to a six-number summary of the deformation between them,
+[ux_L, uy_L, div_L, ux_R, uy_R, div_R]. It has no parameters and is differentiable, so it serves
+twice: on observed frames it drives the touch-aware attention bias (detached), and on frames
+decoded from predicted tactile latents it is supervised against the ground truth (proxy loss).
+"""
+
+import torch
+import torch.nn.functional as F
+
+GREY_WEIGHTS = (0.299, 0.587, 0.114)
+PROXY_WEIGHT = 0.05  # Eq. 15: L_F = 0.05 SmoothL1(F_hat, F*)
+
+
+def grey(img: torch.Tensor) -> torch.Tensor:
+    """(..., 3, H, W) RGB in [0, 1] -> (..., H, W) luminance."""
+    r, g, b = img.unbind(dim=-3)
+    return GREY_WEIGHTS[0] * r + GREY_WEIGHTS[1] * g + GREY_WEIGHTS[2] * b
+
+
+def _ddx(img: torch.Tensor) -> torch.Tensor:
+    """Centred difference 0.5 * (I[x+1] - I[x-1]) with one pixel of zero padding: (..., H, W)."""
+    padded = F.pad(img, (1, 1))
+    return 0.5 * (padded[..., 2:] - padded[..., :-2])
+
+
+def _ddy(img: torch.Tensor) -> torch.Tensor:
+    padded = F.pad(img, (0, 0, 1, 1))
+    return 0.5 * (padded[..., 2:, :] - padded[..., :-2, :])
+
+
+def _phi_sensor(prev: torch.Tensor, cur: torch.Tensor, eps: float) -> torch.Tensor:
+    """One sensor, grey frames (..., H, W) -> (..., 3) = [<u_x>, <u_y>, <div u>]."""
+    d_i = cur - prev
+    g_x, g_y = _ddx(cur), _ddy(cur)
+    norm = torch.sqrt(g_x**2 + g_y**2 + eps)
+    u_x, u_y = d_i * g_x / norm, d_i * g_y / norm  # App. B, gradient-aligned deformation field
+    div = _ddx(u_x) + _ddy(u_y)
+    return torch.stack([u_x.mean((-2, -1)), u_y.mean((-2, -1)), div.mean((-2, -1))], dim=-1)
+
+
+def phi(prev: torch.Tensor, cur: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """Phi on tactile mosaics (..., 3, H, W) in [0, 1], left half = left sensor -> (..., 6).
+
+    Each sensor is differentiated on its own half, so the seam between them adds nothing.
+    """
+    if prev.shape != cur.shape or cur.shape[-3] != 3:
+        raise ValueError(f"phi expects two (..., 3, H, W) mosaics, got {prev.shape=} {cur.shape=}")
+    half = cur.shape[-1] // 2
+    i_prev, i_cur = grey(prev), grey(cur)
+    left = _phi_sensor(i_prev[..., :half], i_cur[..., :half], eps)
+    right = _phi_sensor(i_prev[..., half:], i_cur[..., half:], eps)
+    return torch.cat([left, right], dim=-1)
+
+
+def transition_proxy(frames: torch.Tensor, blocks: int) -> torch.Tensor:
+    """Eq. S9: Phi over consecutive frames, grouped by causal block.
+
+    frames: (B, 1 + blocks * n, 3, H, W), frame 0 the condition -> (B, blocks, n, 6), where block c
+    holds Phi(I_{u_c}, I_{u_c + 1}), ..., Phi(I_{u_c + n - 1}, I_{u_c + n}).
+    """
+    f = phi(frames[:, :-1], frames[:, 1:])  # (B, blocks * n, 6)
+    return f.unflatten(1, (blocks, -1))
+
+
+def observed_proxy(frames: torch.Tensor, prev_frame: torch.Tensor, blocks: int,
+                   frames_per_block: int) -> torch.Tensor:
+    """Eq. S10: F_c^obs = Phi(I_{u_c - n}, I_{u_c}), one non-adjacent difference per block.
+
+    frames: (B, T, 3, H, W) observed frames with frame 0 at anchor u_1 = 0 and u_c = (c - 1) n,
+    n = frames_per_block; prev_frame: (B, 3, H, W), the frame n steps before frame 0.
+    Only the anchors are read, so T >= 1 + (blocks - 1) n suffices -> (B, blocks, 6).
+    """
+    n = frames_per_block
+    anchors = frames[:, 0 : (blocks - 1) * n + 1 : n]  # (B, blocks, 3, H, W)
+    earlier = torch.cat([prev_frame[:, None], anchors[:, :-1]], dim=1)
+    return phi(earlier, anchors)
+
+
+def touch_bias(f_obs: torch.Tensor, alpha: float, theta: float, temperature: float,
+               b_max: float) -> torch.Tensor:
+    """Eq. S7: b_c = clip(alpha * tanh(ReLU(||F_obs||_2 - theta) / T), 0, b_max), detached."""
+    score = torch.tanh(F.relu(f_obs.detach().norm(dim=-1) - theta) / temperature)
+    return (alpha * score).clamp(0.0, b_max)
+
+
+def proxy_loss(f_hat: torch.Tensor, f_star: torch.Tensor, weight: float = PROXY_WEIGHT):
+    """Eq. 15: weight * SmoothL1(F_hat, F*), mean over every element."""
+    return weight * F.smooth_l1_loss(f_hat, f_star)

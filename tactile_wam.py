@@ -1,0 +1,868 @@
+"""Tactile-WAM: config presets, the causal-VAE stand-in, the Wan-style DiT, losses and sampler.
+
+Read next to the paper (Sec. 4, App. B). Time convention, stated once: s = 1 is noise, s = 0 is
+data; x_s = (1 - s) x0 + s eps and the model predicts the velocity v = eps - x0 (Eq. 2-4).
+"""
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
+
+import attention as attn
+import proxy
+
+# ----------------------------------------------------------------------------- config
+
+
+@dataclass(frozen=True)
+class Variant:
+    """Which parts of Tactile-WAM are on (paper Tables 2 and 5)."""
+
+    tactile: bool  # tactile history and future-tactile tokens at all
+    videoclean: bool  # Eq. 10: video queries never read tactile keys
+    proxy_loss: bool  # Eq. 15: SmoothL1 on Phi of decoded predicted touch
+    touch_bias: bool  # Eq. 13: contact-change bias on action -> touch logits
+
+
+VARIANTS = {
+    "rgb": Variant(False, False, False, False),  # DreamZero-like, no touch tokens
+    "naive": Variant(True, False, False, False),  # Naive VT-WAM
+    "videoclean": Variant(True, True, False, False),
+    "full": Variant(True, True, True, True),
+    "no_videoclean": Variant(True, False, True, True),
+    "force_only": Variant(True, True, True, False),
+    "bias_only": Variant(True, True, False, True),
+}
+
+
+@dataclass
+class Config:
+    # backbone (Wan2.2-TI2V-5B shapes in `full`)
+    dim: int = 3072
+    depth: int = 30
+    heads: int = 24
+    ffn_dim: int = 14336
+    freq_dim: int = 256  # sinusoidal timestep features
+    text_dim: int = 4096  # UMT5-XXL feature width
+    text_len: int = 64  # instruction tokens (UTF-8 bytes) fed to the text stand-in
+    eps: float = 1e-6
+    action_hidden: int = 1024  # action head Linear(D, 1024)-ReLU-Linear(1024, D_a)
+    # VAE stand-in (causal 3-D conv; temporal factor 4, first frame alone)
+    latent_channels: int = 48
+    spatial_factor: int = 16
+    vae_width: int = 128
+    image_size: tuple = (160, 320)  # (H, W) the VAE input of RGB frames
+    tactile_size: tuple = (160, 320)  # (H, W) the VAE input of the [left | right] mosaic
+    # time layout: 1 + 4 * blocks * latents_per_block frames
+    blocks: int = 4  # causal blocks C after the clean condition frame
+    latents_per_block: int = 2
+    actions_per_block: int = 24
+    action_dim: int = 8  # D_a, shared width of actions and states (zero-padded)
+    # flow matching and losses
+    train_levels: int = 1000  # discrete training noise levels
+    shift: float = 5.0  # Wan's sigma shift, s' = shift s / (1 + (shift - 1) s)
+    sample_steps: int = 10  # Euler steps per block at inference
+    lambda_tactile: float = 1.0  # lambda_tau; the paper does not give its value
+    lambda_proxy: float = 0.05  # Eq. 15
+    # touch-aware bias (Eq. 11-12); the paper gives no values, these suit our Phi scale
+    bias_alpha: float = 2.0
+    bias_theta: float = 0.002
+    bias_temperature: float = 0.01
+    bias_max: float = 2.0
+    # variant and numerics
+    variant: str = "full"
+    attention: str = "sdpa"  # or "flex" (CUDA)
+    grad_checkpoint: bool = False
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown {self.variant=}; valid: {sorted(VARIANTS)}")
+        if self.dim % self.heads or (self.dim // self.heads) % 2:
+            raise ValueError(f"dim must split into even heads, got {self.dim=} {self.heads=}")
+        if self.spatial_factor & (self.spatial_factor - 1):
+            raise ValueError(f"spatial_factor must be a power of two, got {self.spatial_factor=}")
+        for name in ("image_size", "tactile_size"):
+            size = tuple(getattr(self, name))
+            object.__setattr__(self, name, size)
+            if any(s % (2 * self.spatial_factor) for s in size):
+                raise ValueError(f"{name} must be divisible by 2 * spatial_factor, got {size}")
+        if self.blocks < 1 or self.latents_per_block < 1 or self.actions_per_block < 1:
+            raise ValueError(f"need at least one block, latent and action: {self.blocks=}")
+
+    @classmethod
+    def preset(cls, name: str, variant: str = "full", **overrides) -> "Config":
+        if name not in PRESETS:
+            raise ValueError(f"unknown preset {name=}; valid: {sorted(PRESETS)}")
+        return cls(**{**PRESETS[name], "variant": variant, **overrides})
+
+    @property
+    def parts(self) -> Variant:
+        return VARIANTS[self.variant]
+
+    @property
+    def frames_per_block(self) -> int:
+        return 4 * self.latents_per_block
+
+    @property
+    def frames(self) -> int:
+        return 1 + self.blocks * self.frames_per_block
+
+    @property
+    def latent_frames(self) -> int:
+        return 1 + self.blocks * self.latents_per_block
+
+    @property
+    def actions(self) -> int:
+        return self.blocks * self.actions_per_block
+
+    def latent_hw(self, size: tuple) -> tuple:
+        return size[0] // self.spatial_factor, size[1] // self.spatial_factor
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS = {
+    # 30 x 3072 Wan2.2-TI2V-5B backbone: 4,999,787,712 parameters, about 5.04 B with our
+    # tactile/action/state modules (test_full_preset_on_meta pins 4.8-5.3 B).
+    "full": {},
+    # Every structural feature at widths that train on two CPU cores: about 0.9 M parameters.
+    "tiny": dict(dim=128, depth=4, heads=4, ffn_dim=512, freq_dim=64, text_dim=32, text_len=32,
+                 action_hidden=128, latent_channels=8, spatial_factor=8, vae_width=16,
+                 image_size=(32, 64), tactile_size=(32, 64), blocks=2, latents_per_block=1,
+                 actions_per_block=4, shift=1.0, sample_steps=8),
+}
+
+# ----------------------------------------------------------------------------- batch contract
+
+
+def batch_spec(cfg: Config) -> dict:
+    """key -> (shape with None for free sizes, dtype, (low, high) or None)."""
+    t, c, k, d = cfg.frames, cfg.blocks, cfg.actions, cfg.action_dim
+    spec = {
+        "video": ((None, t, 3, None, None), torch.uint8, None),
+        "state": ((None, c, d), torch.float32, (-1.0, 1.0)),
+        "action": ((None, k, d), torch.float32, (-1.0, 1.0)),
+        "action_mask": ((None, k, d), torch.bool, None),
+        "text_tokens": ((None, cfg.text_len), torch.int64, (0, 255)),
+    }
+    if cfg.parts.tactile:
+        spec["tactile"] = ((None, t, 3, None, None), torch.uint8, None)
+        spec["tactile_prev"] = ((None, 3, None, None), torch.uint8, None)
+    return spec
+
+
+def check_batch(cfg: Config, batch: dict) -> int:
+    """Raise ValueError naming the first bad key; return the batch size."""
+    spec = batch_spec(cfg)
+    latent = (None, cfg.latent_channels, cfg.latent_frames)
+    optional = {"video_latents": (latent + cfg.latent_hw(cfg.image_size), torch.float32, None),
+                "tactile_latents": (latent + cfg.latent_hw(cfg.tactile_size), torch.float32, None)}
+    spec.update({k: v for k, v in optional.items() if k in batch})
+    size = None
+    for key, (shape, dtype, bounds) in spec.items():
+        if key not in batch:
+            raise ValueError(f"batch is missing {key!r}: expected {dtype} of shape {shape}")
+        x = batch[key]
+        want = ("B",) + tuple(shape[1:])
+        if not isinstance(x, torch.Tensor) or x.dtype != dtype or x.ndim != len(shape) or any(
+                s is not None and s != n for s, n in zip(shape, x.shape)):
+            got = (x.dtype, tuple(x.shape)) if isinstance(x, torch.Tensor) else type(x)
+            raise ValueError(f"batch[{key!r}]: expected {dtype} of shape {want}, got {got}")
+        size = size or x.shape[0]
+        if x.shape[0] != size:
+            raise ValueError(f"batch[{key!r}] has batch size {x.shape[0]}, expected {size}")
+        if x.is_floating_point() and not torch.isfinite(x).all():
+            raise ValueError(f"batch[{key!r}] contains NaN or inf")
+        if bounds and x.numel() and (x.min() < bounds[0] or x.max() > bounds[1]):
+            raise ValueError(f"batch[{key!r}] must lie in [{bounds[0]}, {bounds[1]}], "
+                             f"got [{x.min().item()}, {x.max().item()}]")
+    return size
+
+
+def tokenize(texts: list, length: int) -> torch.Tensor:
+    """Instructions -> (B, length) int64 UTF-8 bytes, 0-padded; the text stand-in's tokens."""
+    out = torch.zeros(len(texts), length, dtype=torch.int64)
+    for i, text in enumerate(texts):
+        codes = list(text.encode("utf-8"))[:length]
+        out[i, : len(codes)] = torch.tensor(codes, dtype=torch.int64)
+    return out
+
+
+def example_batch(cfg: Config, batch_size: int = 2, seed: int = 0) -> dict:
+    """A valid random batch for any preset and variant (smooth images, so Phi is not noise)."""
+    g = torch.Generator().manual_seed(seed)
+
+    def frames(lead, size):
+        coarse = torch.rand(*lead, 3, size[0] // 4, size[1] // 4, generator=g)
+        up = F.interpolate(coarse.flatten(0, -4), size=size, mode="bilinear")
+        return (255 * up).round().to(torch.uint8).unflatten(0, lead)
+
+    b, k, d = batch_size, cfg.actions, cfg.action_dim
+    mask = torch.ones(b, k, d, dtype=torch.bool)
+    mask[..., -1] = False  # the 7-D action is zero-padded to D_a = 8
+    return {
+        "video": frames((b, cfg.frames), cfg.image_size),
+        "tactile": frames((b, cfg.frames), cfg.tactile_size),
+        "tactile_prev": frames((b,), cfg.tactile_size),
+        "state": torch.rand(b, cfg.blocks, d, generator=g) * 2 - 1,
+        "action": (torch.rand(b, k, d, generator=g) * 2 - 1) * mask,
+        "action_mask": mask,
+        "text_tokens": tokenize(["insert the peg into the hole"] * b, cfg.text_len),
+    }
+
+
+def normalize(x: torch.Tensor, q01: torch.Tensor, q99: torch.Tensor) -> torch.Tensor:
+    """Eq. S6: clip(2 (x - q01) / (q99 - q01) - 1, -1, 1); zero-range dims keep their value."""
+    span = q99 - q01
+    scaled = (2 * (x - q01) / torch.where(span > 0, span, 1) - 1).clamp(-1, 1)
+    return torch.where(span > 0, scaled, x)
+
+
+def unnormalize(y: torch.Tensor, q01: torch.Tensor, q99: torch.Tensor) -> torch.Tensor:
+    span = q99 - q01
+    return torch.where(span > 0, (y + 1) / 2 * span + q01, y)
+
+
+# ----------------------------------------------------------------------------- images and VAE
+
+
+def to_unit(frames: torch.Tensor, size: tuple) -> torch.Tensor:
+    """uint8 (..., 3, H, W) -> float (..., 3, *size) in [0, 1], resized bilinearly as a whole."""
+    x = frames.float() / 255
+    if tuple(x.shape[-2:]) != tuple(size):
+        x = F.interpolate(x.flatten(0, -4), size=size, mode="bilinear",
+                          align_corners=False).unflatten(0, x.shape[:-3])
+    return x
+
+
+def mosaic(left: torch.Tensor, right: torch.Tensor, size: tuple) -> torch.Tensor:
+    """Eq. S1: [left | right] along the width, then the whole mosaic resized to `size`."""
+    return to_unit(torch.cat([left, right], dim=-1), size)
+
+
+def vae_input(unit: torch.Tensor) -> torch.Tensor:
+    """(B, T, 3, H, W) in [0, 1] -> (B, 3, T, H, W) in [-1, 1] (mean and std 0.5)."""
+    return ((unit - 0.5) / 0.5).transpose(1, 2)
+
+
+class CausalConv3d(nn.Conv3d):
+    """A 3x3x3 conv padded in time on the left only: output frame n sees input frames <= n."""
+
+    def __init__(self, cin: int, cout: int, stride: int = 1):
+        super().__init__(cin, cout, 3, stride=(1, stride, stride), padding=(0, 1, 1))
+
+    def forward(self, x):
+        return super().forward(F.pad(x, (0, 0, 0, 0, 2, 0)))
+
+
+class CausalVAE(nn.Module):
+    """Stand-in for Wan2.2's causal VAE: 1 + 4k frames -> 1 + k latents, first frame alone.
+
+    The first frame is repeated three times in front, so every latent frame is one group of 4
+    and latent 0 depends on frame 0 only. A deterministic autoencoder is enough here: it is
+    trained on reconstruction, then frozen.
+    """
+
+    def __init__(self, latent_channels: int, spatial_factor: int, width: int):
+        super().__init__()
+        n_down = int(math.log2(spatial_factor))
+        # The full-resolution layers are 2x2 patch (un)embeddings; the 3x3x3 causal convs run
+        # from half resolution down, which keeps the stand-in cheap on a CPU.
+        enc = [nn.Conv3d(3, width, (1, 2, 2), stride=(1, 2, 2))]
+        for _ in range(n_down - 1):
+            enc += [nn.SiLU(), CausalConv3d(width, width, stride=2)]
+        self.encoder = nn.Sequential(*enc, nn.SiLU(), CausalConv3d(width, width))
+        self.to_latent = nn.Conv3d(4 * width, latent_channels, 1)
+        self.from_latent = nn.Conv3d(latent_channels, 4 * width, 1)
+        dec = [CausalConv3d(width, width)]
+        for _ in range(n_down - 1):
+            dec += [nn.SiLU(), nn.Upsample(scale_factor=(1, 2, 2)), CausalConv3d(width, width)]
+        dec += [nn.SiLU(), nn.ConvTranspose3d(width, 3, (1, 2, 2), stride=(1, 2, 2))]
+        self.decoder = nn.Sequential(*dec)
+        self.width = width
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 3, 1 + 4k, H, W) in [-1, 1] -> (B, z, 1 + k, H / f, W / f)."""
+        if (x.shape[2] - 1) % 4:
+            raise ValueError(f"the VAE takes 1 + 4k frames, got {x.shape[2]}")
+        h = self.encoder(x)
+        h = torch.cat([h[:, :, :1].expand(-1, -1, 3, -1, -1), h], dim=2)  # (B, w, 4 + 4k, h, w)
+        b, w, t, hh, ww = h.shape
+        h = h.view(b, w, t // 4, 4, hh, ww).transpose(2, 3).reshape(b, 4 * w, t // 4, hh, ww)
+        return self.to_latent(h)
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """(B, z, 1 + k, h, w) -> (B, 3, 1 + 4k, H, W), roughly in [-1, 1]."""
+        h = self.from_latent(z)
+        b, _, n, hh, ww = h.shape
+        h = h.view(b, 4, self.width, n, hh, ww).permute(0, 2, 3, 1, 4, 5)
+        h = h.reshape(b, self.width, 4 * n, hh, ww)[:, :, 3:]  # drop the repeated first frame
+        return self.decoder(h)
+
+    def loss(self, x: torch.Tensor) -> torch.Tensor:
+        """Reconstruction loss used to pretrain the stand-in: MSE + L1 on [-1, 1] frames."""
+        rec = self.decode(self.encode(x))
+        return F.mse_loss(rec, x) + F.l1_loss(rec, x)
+
+    def freeze(self) -> "CausalVAE":
+        """Eval mode and no gradient into the weights; gradients still reach the inputs."""
+        self.eval().requires_grad_(False)
+        return self
+
+    def train(self, mode: bool = True):
+        # A frozen VAE stays in eval mode when its parent switches to train().
+        frozen = not any(p.requires_grad for p in self.parameters())
+        return super().train(mode and not frozen)
+
+
+class TextStandIn(nn.Module):
+    """Frozen stand-in for UMT5-XXL: a fixed random embedding of UTF-8 bytes (0 = padding)."""
+
+    def __init__(self, text_dim: int):
+        super().__init__()
+        # Given an empty weight: nn.Embedding's own normal_ init is slow on the meta device.
+        self.embed = nn.Embedding(256, text_dim, padding_idx=0, _weight=torch.empty(256, text_dim))
+        self.requires_grad_(False)
+
+    def reset_parameters(self):
+        nn.init.uniform_(self.embed.weight, -3**0.5, 3**0.5)  # unit variance
+        with torch.no_grad():
+            self.embed.weight[0] = 0
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        return self.embed(tokens)  # (B, L, text_dim)
+
+
+# ----------------------------------------------------------------------------- flow matching
+
+
+def interpolate(x0: torch.Tensor, eps: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """Eq. 2: x_s = (1 - s) x0 + s eps."""
+    return (1 - s) * x0 + s * eps
+
+
+def velocity_target(x0: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+    """Eq. 2: u = eps - x0."""
+    return eps - x0
+
+
+def predict_x0(xs: torch.Tensor, v: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """x0-hat = x_s - s v-hat (exact when v-hat = eps - x0)."""
+    return xs - s * v
+
+
+def shift_sigma(s: torch.Tensor, shift: float) -> torch.Tensor:
+    return shift * s / (1 + (shift - 1) * s)
+
+
+class FlowSchedule(nn.Module):
+    """The 1000-level training scheduler, its unit-mean loss weights and the Euler sampler."""
+
+    def __init__(self, levels: int, shift: float):
+        super().__init__()
+        s = torch.linspace(1, 0, levels + 1)[:-1]  # level 0 is pure noise, never exactly data
+        sigma = shift_sigma(s, shift)
+        # A bump centred on the middle levels, normalised to unit mean over the levels.
+        w = torch.exp(-2 * ((sigma * levels - levels / 2) / levels) ** 2)
+        self.register_buffer("sigmas", sigma, persistent=False)
+        self.register_buffer("weights", w / w.mean(), persistent=False)
+        self.shift = shift
+
+    def sample_levels(self, shape, generator=None):
+        idx = torch.randint(0, len(self.sigmas), shape, generator=generator)
+        return self.sigmas[idx.to(self.sigmas.device)], self.weights[idx.to(self.sigmas.device)]
+
+    def inference_sigmas(self, steps: int) -> torch.Tensor:
+        return shift_sigma(torch.linspace(1, 0, steps + 1), self.shift)
+
+
+def euler_step(x: torch.Tensor, v: torch.Tensor, s: float, s_next: float) -> torch.Tensor:
+    """One Euler step of dx/ds = v from s to s_next < s."""
+    return x + (s_next - s) * v
+
+
+# ----------------------------------------------------------------------------- DiT
+
+
+def sinusoidal(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """(...,) -> (..., dim) timestep features, cos then sin, as Wan's sinusoidal_embedding_1d."""
+    half = dim // 2
+    freqs = torch.pow(10000, -torch.arange(half, device=t.device, dtype=torch.float64) / half)
+    angles = t.double()[..., None] * freqs
+    return torch.cat([torch.cos(angles), torch.sin(angles)], dim=-1).float()
+
+
+def rope_frequencies(head_dim: int) -> tuple:
+    """Wan's 3-D split of the rotary channels (t, h, w) and the 1-D set over all channels."""
+    def freqs(d):
+        return 1.0 / torch.pow(10000, torch.arange(0, d, 2, dtype=torch.float64) / d)
+    d_hw = 2 * (head_dim // 6)
+    return (freqs(head_dim - 2 * d_hw), freqs(d_hw), freqs(d_hw)), freqs(head_dim)
+
+
+def rope_angles(layout: attn.TokenLayout, head_dim: int, video_hw: tuple,
+                tactile_tokens: int) -> torch.Tensor:
+    """(N, head_dim / 2) rotation angles: 3-D RoPE for video, 1-D RoPE for everything else.
+
+    Clean and noisy copies of a frame share their positions (teacher forcing). The 1-D position
+    of a tactile token is frame * patches + patch; of an action, its chunk index; of a state,
+    its block.
+    """
+    (f_t, f_h, f_w), f_1d = rope_frequencies(head_dim)
+    g, frame = layout.group, layout.frame.double()
+    n = len(layout)
+    # Position of each token inside its frame, from its order within the group.
+    order = torch.zeros(n, dtype=torch.float64)
+    for grp in attn.GROUP_NAMES:
+        hit = g == attn.GROUP_NAMES.index(grp)
+        per = video_hw[0] * video_hw[1] if grp == "video" else tactile_tokens
+        order[hit] = (torch.arange(int(hit.sum()), dtype=torch.float64) % max(per, 1))
+    row, col = torch.div(order, video_hw[1], rounding_mode="floor"), order % video_hw[1]
+    video = torch.cat([frame[:, None] * f_t, row[:, None] * f_h, col[:, None] * f_w], dim=1)
+    pos = torch.where(g == attn.STATE, layout.block.double(), frame)
+    touch = (g == attn.TACTILE_HISTORY) | (g == attn.FUTURE_TACTILE)
+    pos = torch.where(touch, frame * tactile_tokens + order, pos)
+    one_d = pos[:, None] * f_1d
+    return torch.where((g == attn.VIDEO)[:, None], video, one_d).float()
+
+
+def apply_rope(x: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
+    """x: (B, H, N, d) with channel pairs (2i, 2i + 1) rotated by angles (N, d / 2)."""
+    cos, sin = angles.cos().to(x.dtype), angles.sin().to(x.dtype)
+    x1, x2 = x[..., 0::2], x[..., 1::2]
+    return torch.stack([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1).flatten(-2)
+
+
+def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    return x * (1 + scale) + shift
+
+
+class RMSNorm(nn.Module):
+    def __init__(self, dim: int, eps: float):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(dim))
+        self.eps = eps
+
+    def forward(self, x):
+        return x * torch.rsqrt(x.float().pow(2).mean(-1, keepdim=True) + self.eps).to(x.dtype) \
+            * self.weight
+
+
+class Attention(nn.Module):
+    """Multi-head attention with q/k RMSNorm over the whole width (Wan); self or cross."""
+
+    def __init__(self, dim: int, heads: int, eps: float):
+        super().__init__()
+        self.q, self.k, self.v, self.o = (nn.Linear(dim, dim) for _ in range(4))
+        self.norm_q, self.norm_k = RMSNorm(dim, eps), RMSNorm(dim, eps)
+        self.heads = heads
+
+    def split(self, x):
+        return x.unflatten(-1, (self.heads, -1)).transpose(1, 2)  # (B, H, N, d)
+
+    def forward(self, x, context=None, angles=None, mask=None, cache=None, backend="sdpa"):
+        """cache: (k, v) of earlier tokens to prepend; returns (output, (k, v) of these tokens)."""
+        src = x if context is None else context
+        q, k = self.split(self.norm_q(self.q(x))), self.split(self.norm_k(self.k(src)))
+        v = self.split(self.v(src))
+        if angles is not None:  # self-attention: q and k are the same tokens
+            q, k = apply_rope(q, angles), apply_rope(k, angles)
+        kv = (k, v)
+        if cache is not None:
+            k, v = torch.cat([cache[0], k], dim=2), torch.cat([cache[1], v], dim=2)
+        if mask is None:
+            out = F.scaled_dot_product_attention(q, k, v)
+        else:
+            out = attn.attend(q, k, v, mask, backend)
+        return self.o(out.transpose(1, 2).flatten(2)), kv
+
+
+class WanBlock(nn.Module):
+    """adaLN-zero DiT block with a per-token timestep: self-attn, cross-attn, GELU FFN."""
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        d = cfg.dim
+        self.norm1 = nn.LayerNorm(d, eps=cfg.eps, elementwise_affine=False)
+        self.self_attn = Attention(d, cfg.heads, cfg.eps)
+        self.norm3 = nn.LayerNorm(d, eps=cfg.eps)
+        self.cross_attn = Attention(d, cfg.heads, cfg.eps)
+        self.norm2 = nn.LayerNorm(d, eps=cfg.eps, elementwise_affine=False)
+        self.ffn = nn.Sequential(nn.Linear(d, cfg.ffn_dim), nn.GELU(approximate="tanh"),
+                                 nn.Linear(cfg.ffn_dim, d))
+        self.modulation = nn.Parameter(torch.zeros(1, 6, d))
+        self.backend = cfg.attention
+
+    def forward(self, x, e, context, angles, mask, cache=None):
+        """x: (B, N, D); e: (B, N, 6, D) projected per-token time; returns (x, (k, v))."""
+        shift1, scale1, gate1, shift2, scale2, gate2 = (self.modulation[:, None] + e).unbind(2)
+        y, kv = self.self_attn(modulate(self.norm1(x), shift1, scale1), angles=angles, mask=mask,
+                               cache=cache, backend=self.backend)
+        x = x + gate1 * y
+        x = x + self.cross_attn(self.norm3(x), context=context)[0]
+        x = x + gate2 * self.ffn(modulate(self.norm2(x), shift2, scale2))
+        return x, kv
+
+
+class Head(nn.Module):
+    """Wan's output head: modulated LayerNorm, then Linear(D, z * 1 * 2 * 2) for video."""
+
+    def __init__(self, dim: int, out: int, eps: float):
+        super().__init__()
+        self.norm = nn.LayerNorm(dim, eps=eps, elementwise_affine=False)
+        self.head = nn.Linear(dim, out)
+        self.modulation = nn.Parameter(torch.zeros(1, 2, dim))
+
+    def features(self, x, e0):
+        shift, scale = (self.modulation[:, None] + e0[:, :, None]).unbind(2)
+        return modulate(self.norm(x), shift, scale)
+
+
+# ----------------------------------------------------------------------------- the model
+
+
+WAN_BACKBONE = ("patch_embedding", "text_embedding", "time_embedding", "time_projection",
+                "blocks", "head")
+
+
+class TactileWAM(nn.Module):
+    """Wan-style DiT over [video | tactile history | future tactile | action | state] tokens."""
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.cfg = cfg
+        d, z, parts = cfg.dim, cfg.latent_channels, cfg.parts
+        # Wan2.2 backbone, named as its state dict so a real checkpoint loads without a key map.
+        self.patch_embedding = nn.Conv3d(z, d, (1, 2, 2), stride=(1, 2, 2))
+        self.text_embedding = nn.Sequential(nn.Linear(cfg.text_dim, d),
+                                            nn.GELU(approximate="tanh"), nn.Linear(d, d))
+        self.time_embedding = nn.Sequential(nn.Linear(cfg.freq_dim, d), nn.SiLU(),
+                                            nn.Linear(d, d))
+        self.time_projection = nn.Sequential(nn.SiLU(), nn.Linear(d, 6 * d))
+        self.blocks = nn.ModuleList(WanBlock(cfg) for _ in range(cfg.depth))
+        self.head = Head(d, z * 4, cfg.eps)
+        # New modules: touch, action and state tokenisers and heads (App. B).
+        if parts.tactile:
+            self.tactile_embedding = nn.Linear(4 * z, d)
+            self.tactile_modality = nn.Parameter(torch.zeros(d))
+            self.tactile_head = nn.Linear(d, 4 * z)
+        self.action_embedding = nn.Linear(cfg.action_dim, d)
+        self.action_time = nn.Sequential(nn.Linear(2 * d, d), nn.SiLU(), nn.Linear(d, d))
+        self.action_head = nn.Sequential(nn.Linear(d, cfg.action_hidden), nn.ReLU(),
+                                         nn.Linear(cfg.action_hidden, cfg.action_dim))
+        self.state_embedding = nn.Sequential(nn.Linear(cfg.action_dim, d), nn.SiLU(),
+                                             nn.Linear(d, d))
+        # Frozen stand-ins for the Wan VAE and UMT5.
+        self.vae = CausalVAE(z, cfg.spatial_factor, cfg.vae_width)
+        self.text_encoder = TextStandIn(cfg.text_dim)
+        for name in ("action", "state"):  # 1st / 99th percentiles, set from the data
+            self.register_buffer(f"{name}_q01", torch.full((cfg.action_dim,), -1.0))
+            self.register_buffer(f"{name}_q99", torch.ones(cfg.action_dim))
+
+        vh, vw = cfg.latent_hw(cfg.image_size)
+        th, tw = cfg.latent_hw(cfg.tactile_size)
+        self.video_grid, self.tactile_grid = (vh // 2, vw // 2), (th // 2, tw // 2)
+        with torch.device("cpu"):  # index tables stay real even when the weights are on meta
+            self.schedule = FlowSchedule(cfg.train_levels, cfg.shift)
+            layout = attn.token_layout(cfg.blocks, cfg.latents_per_block, vh * vw // 4,
+                                       th * tw // 4, cfg.actions_per_block, parts.tactile)
+            allowed = attn.build_mask(layout, parts.videoclean)
+            angles = rope_angles(layout, d // cfg.heads, self.video_grid, th * tw // 4)
+        self.layout = layout
+        self.register_buffer("allowed", allowed, persistent=False)
+        self.register_buffer("angles", angles, persistent=False)
+        self.initialize_weights()
+
+    def initialize_weights(self):
+        # Linear layers: Xavier; embeddings of latents as Linear layers (Wan, DiT).
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_uniform_(m.weight)
+                nn.init.zeros_(m.bias)
+        nn.init.xavier_uniform_(self.patch_embedding.weight.flatten(1))
+        self.text_encoder.reset_parameters()
+        # adaLN-zero: every block starts as the identity.
+        nn.init.zeros_(self.time_projection[1].weight)
+        # Output layers start at zero, so the first prediction is v = 0.
+        outputs = [self.head.head, self.action_head[2]]
+        if self.cfg.parts.tactile:
+            outputs.append(self.tactile_head)
+        for m in outputs:
+            nn.init.zeros_(m.weight)
+            nn.init.zeros_(m.bias)
+
+    @property
+    def device(self):
+        return self.action_q01.device
+
+    # ------------------------------------------------------------------ tokens
+
+    def embed_video(self, lat: torch.Tensor) -> torch.Tensor:
+        """(B, z, F, h, w) -> (B, F * h/2 * w/2, D)."""
+        return self.patch_embedding(lat).flatten(2).transpose(1, 2)
+
+    def embed_tactile(self, lat: torch.Tensor) -> torch.Tensor:
+        """(B, z, F, h, w) -> (B, F * h/2 * w/2, D) via 2x2 patches of 4z values."""
+        b, z, f, h, w = lat.shape
+        p = lat.view(b, z, f, h // 2, 2, w // 2, 2).permute(0, 2, 3, 5, 1, 4, 6)
+        return self.tactile_embedding(p.reshape(b, -1, 4 * z)) + self.tactile_modality
+
+    def embed_action(self, a: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """Eq. S3: actions (B, K, D_a) and noise levels (B, K) -> (B, K, D)."""
+        x = torch.cat([self.action_embedding(a), sinusoidal(t, self.cfg.dim)], dim=-1)
+        return self.action_time(x)
+
+    def unpatchify(self, x: torch.Tensor, frames: int, grid: tuple) -> torch.Tensor:
+        """(B, F * gh * gw, z * 4) -> (B, z, F, 2 gh, 2 gw)."""
+        b, z = x.shape[0], self.cfg.latent_channels
+        x = x.view(b, frames, grid[0], grid[1], z, 2, 2).permute(0, 4, 1, 2, 5, 3, 6)
+        return x.reshape(b, z, frames, 2 * grid[0], 2 * grid[1])
+
+    # ------------------------------------------------------------------ backbone
+
+    def run_blocks(self, x, t, context, angles, mask, caches=None):
+        """x: (B, N, D), t: (B, N) noise levels in [0, 1000); returns (features, per-layer kv)."""
+        e0 = self.time_embedding(sinusoidal(t, self.cfg.freq_dim))  # (B, N, D)
+        e = self.time_projection(e0).unflatten(-1, (6, self.cfg.dim))  # (B, N, 6, D)
+        kvs = []
+        for i, block in enumerate(self.blocks):
+            cache = None if caches is None else caches[i]
+            if self.cfg.grad_checkpoint and self.training:
+                x, kv = checkpoint(block, x, e, context, angles, mask, cache, use_reentrant=False)
+            else:
+                x, kv = block(x, e, context, angles, mask, cache)
+            kvs.append(kv)
+        return self.head.features(x, e0), kvs
+
+    def text_context(self, tokens: torch.Tensor) -> torch.Tensor:
+        return self.text_embedding(self.text_encoder(tokens))  # (B, L, D)
+
+    # ------------------------------------------------------------------ inputs
+
+    @torch.no_grad()
+    def encode(self, frames: torch.Tensor, size: tuple) -> tuple:
+        """uint8 (B, T, 3, H, W) -> (latents (B, z, 1 + (T - 1) / 4, h, w), unit frames)."""
+        unit = to_unit(frames.to(self.device), size)
+        return self.vae.encode(vae_input(unit)), unit
+
+    def block_bias(self, tactile_unit, tactile_prev, blocks):
+        """b_c for blocks 1..blocks from observed frames only, (B, blocks)."""
+        cfg = self.cfg
+        prev = to_unit(tactile_prev.to(self.device), cfg.tactile_size)
+        f_obs = proxy.observed_proxy(tactile_unit, prev, blocks, cfg.frames_per_block)
+        return proxy.touch_bias(f_obs, cfg.bias_alpha, cfg.bias_theta, cfg.bias_temperature,
+                                cfg.bias_max)
+
+    def attention_mask(self, layout, allowed, bias=None):
+        """Additive float mask for `layout`, with the touch bias when the variant has it."""
+        full_bias = None
+        if bias is not None and self.cfg.parts.touch_bias:
+            full_bias = attn.bias_matrix(layout, bias, self.cfg.latents_per_block)
+        return attn.additive_mask(allowed, full_bias)
+
+    # ------------------------------------------------------------------ training
+
+    def loss(self, batch: dict, generator: torch.Generator | None = None) -> tuple:
+        """Flow-matching losses (Eq. 3, 16) and the proxy loss (Eq. 15) on one batch.
+
+        Batch keys (B = batch size, T = cfg.frames = 1 + 4 C L, K = C * actions_per_block):
+          video         uint8 (B, T, 3, H, W)   RGB frames; frame 0 is the clean condition
+          tactile       uint8 (B, T, 3, Ht, Wt) [left | right] mosaics (not for variant rgb)
+          tactile_prev  uint8 (B, 3, Ht, Wt)    mosaic 4 L frames before frame 0 (Eq. 11)
+          state         float32 (B, C, D_a)     normalised state at each block's anchor, [-1, 1]
+          action        float32 (B, K, D_a)     normalised expert actions, [-1, 1], 0 if padded
+          action_mask   bool (B, K, D_a)        valid action elements (padding dims, episode end)
+          text_tokens   int64 (B, text_len)     instruction bytes from tokenize(), 0 = padding
+        Frames of any size are resized bilinearly to cfg.image_size / cfg.tactile_size.
+        Optional video_latents / tactile_latents (B, z, 1 + C L, h, w) are the frozen VAE's
+        encodings of those frames, precomputed once to skip the encoder at every step.
+        Returns (loss, logs) with float logs video, tactile, action, proxy (unweighted
+        SmoothL1) and video/block{c}, action/block{c} for c = 1..C.
+        """
+        cfg, parts = self.cfg, self.cfg.parts
+        b = check_batch(cfg, batch)
+        dev, c, lpb = self.device, cfg.blocks, cfg.latents_per_block
+        zv = batch.get("video_latents")  # (B, z, 1 + C L, h, w)
+        if zv is None:
+            zv, _ = self.encode(batch["video"], cfg.image_size)
+        zv = zv.to(dev)
+
+        # One noise level per causal block, shared by its video, tactile and action targets.
+        sigma, weight = self.schedule.sample_levels((b, c), generator)  # (B, C)
+        eps_v = torch.randn(zv[:, :, 1:].shape, generator=generator).to(dev)
+        eps_a = torch.randn(batch["action"].shape, generator=generator).to(dev)
+        s_lat = sigma.repeat_interleave(lpb, dim=1)[:, None, :, None, None]  # (B, 1, C L, 1, 1)
+        s_act = sigma.repeat_interleave(cfg.actions_per_block, dim=1)[..., None]  # (B, K, 1)
+        action = batch["action"].to(dev)
+        xt_v = interpolate(zv[:, :, 1:], eps_v, s_lat)
+        xt_a = interpolate(action, eps_a, s_act)
+        t_block = sigma * cfg.train_levels  # (B, C)
+
+        layout, last_clean = self.layout, 1 + (c - 1) * lpb
+        parts_x = [self.embed_video(zv[:, :, :last_clean]), self.embed_video(xt_v)]
+        bias = None
+        if parts.tactile:
+            eps_t_shape = (b, cfg.latent_channels, c * lpb, *cfg.latent_hw(cfg.tactile_size))
+            eps_t = torch.randn(eps_t_shape, generator=generator).to(dev)
+            zt, tac_unit = batch.get("tactile_latents"), to_unit(batch["tactile"].to(dev),
+                                                                 cfg.tactile_size)
+            zt = (self.encode(batch["tactile"], cfg.tactile_size)[0] if zt is None else zt).to(dev)
+            xt_t = interpolate(zt[:, :, 1:], eps_t, s_lat)
+            parts_x += [self.embed_tactile(zt[:, :, :last_clean]), self.embed_tactile(xt_t)]
+            bias = self.block_bias(tac_unit, batch["tactile_prev"], c)
+        t_tok = torch.where(layout.clean.to(dev), 0.0,
+                            t_block.gather(1, (layout.block.to(dev) - 1).clamp(min=0)
+                                           .expand(b, -1)))  # (B, N)
+        is_action = layout.group == attn.ACTION
+        parts_x += [self.embed_action(xt_a, t_tok[:, is_action]),
+                    self.state_embedding(batch["state"].to(dev))]
+        x = torch.cat(parts_x, dim=1)
+        mask = self.attention_mask(layout, self.allowed, bias)
+        feats, _ = self.run_blocks(x, t_tok, self.text_context(batch["text_tokens"].to(dev)),
+                                   self.angles, mask)
+
+        # Heads on the noisy tokens.
+        n_frames = c * lpb
+        v_video = self.unpatchify(self.head.head(feats[:, layout.where(attn.VIDEO, False)]),
+                                  n_frames, self.video_grid)
+        v_action = self.action_head(feats[:, is_action])
+        logs = {}
+        l_video = self._weighted(v_video, velocity_target(zv[:, :, 1:], eps_v), weight, None,
+                                 "video", logs)
+        l_action = self._weighted(v_action, velocity_target(action, eps_a), weight,
+                                  batch["action_mask"].to(dev), "action", logs)
+        total = l_video + l_action
+        logs["tactile"] = logs["proxy"] = 0.0
+        if parts.tactile:
+            v_touch = self.unpatchify(self.tactile_head(feats[:, layout.where(
+                attn.FUTURE_TACTILE)]), n_frames, self.tactile_grid)
+            l_touch = self._weighted(v_touch, velocity_target(zt[:, :, 1:], eps_t), weight, None,
+                                     "tactile", logs)
+            total = total + cfg.lambda_tactile * l_touch
+            # Proxy loss: x0-hat decoded by the frozen decoder, Phi against the ground truth.
+            with torch.set_grad_enabled(parts.proxy_loss and torch.is_grad_enabled()):
+                x0_hat = torch.cat([zt[:, :, :1], predict_x0(xt_t, v_touch, s_lat)], dim=2)
+                decoded = (self.vae.decode(x0_hat).transpose(1, 2) + 1) / 2  # (B, T, 3, H, W)
+                l_proxy = proxy.proxy_loss(proxy.transition_proxy(decoded, c),
+                                           proxy.transition_proxy(tac_unit, c), weight=1.0)
+            logs["proxy"] = l_proxy.item()
+            if parts.proxy_loss:
+                total = total + cfg.lambda_proxy * l_proxy
+        logs["loss"] = total.item()
+        return total, logs
+
+    def _weighted(self, pred, target, weight, valid, name, logs):
+        """Timestep-weighted MSE averaged over valid elements, overall and per block."""
+        c = self.cfg.blocks
+        if pred.ndim == 5:  # latents (B, z, C L, h, w) -> (B, C, elements)
+            pred, target = pred.transpose(1, 2), target.transpose(1, 2)
+        err = (pred - target).pow(2).reshape(pred.shape[0], c, -1)
+        valid = torch.ones_like(err) if valid is None else valid.reshape(err.shape).float()
+        weighted = err * weight[:, :, None] * valid
+        per_block = weighted.sum((0, 2)) / valid.sum((0, 2)).clamp(min=1)
+        for i, v in enumerate(per_block.tolist()):
+            logs[f"{name}/block{i + 1}"] = v
+        loss = weighted.sum() / valid.sum().clamp(min=1)
+        logs[name] = loss.item()
+        return loss
+
+    # ------------------------------------------------------------------ inference
+
+    @torch.no_grad()
+    def sample(self, obs: dict, block: int = 1, steps: int | None = None, use_cache: bool = True,
+               generator: torch.Generator | None = None) -> dict:
+        """Predict block `block` (1..C) given the clean past; Euler steps on the flow ODE.
+
+        obs: video, tactile uint8 (B, 1 + (block - 1) 4 L, 3, H, W), the frames observed so far
+        in this window; tactile_prev uint8 (B, 3, Ht, Wt); state float32 (B, D_a) normalised,
+        the state at this block's anchor; text_tokens int64 (B, text_len).
+        The clean past is encoded once and its keys/values cached for every Euler step
+        (use_cache=False recomputes them, for checking). Returns video and tactile latents
+        (B, z, L, h, w), normalised actions (B, K, D_a) and un-normalised `action`.
+        """
+        cfg, parts, dev = self.cfg, self.cfg.parts, self.device
+        lpb, k_act = cfg.latents_per_block, cfg.actions_per_block
+        if not 1 <= block <= cfg.blocks:
+            raise ValueError(f"block must be in 1..{cfg.blocks}, got {block=}")
+        need = 1 + (block - 1) * cfg.frames_per_block
+        keys = ["video", "tactile"] if parts.tactile else ["video"]
+        for key in keys:
+            if obs[key].ndim != 5 or obs[key].shape[1] != need:
+                raise ValueError(f"obs[{key!r}] must be (B, {need}, 3, H, W) for {block=}, "
+                                 f"got {tuple(obs[key].shape)}")
+        steps = steps or cfg.sample_steps
+        zv, _ = self.encode(obs["video"], cfg.image_size)
+        b = zv.shape[0]
+        lay = self.layout
+        clean = lay.clean & (lay.block < block)
+        noisy = ~lay.clean & (lay.block == block)
+        order = torch.cat([clean.nonzero()[:, 0], noisy.nonzero()[:, 0]])  # clean first
+        sub = lay.select(order)
+        n_clean = int(clean.sum())
+        allowed = self.allowed[order][:, order]
+        angles = self.angles[order]
+
+        clean_x = [self.embed_video(zv)]
+        bias = None
+        vh, vw = cfg.latent_hw(cfg.image_size)
+        th, tw = cfg.latent_hw(cfg.tactile_size)
+        x_v = torch.randn(b, cfg.latent_channels, lpb, vh, vw, generator=generator).to(dev)
+        x_a = torch.randn(b, k_act, cfg.action_dim, generator=generator).to(dev)
+        x_t = None
+        if parts.tactile:
+            zt, tac_unit = self.encode(obs["tactile"], cfg.tactile_size)
+            clean_x.append(self.embed_tactile(zt))
+            x_t = torch.randn(b, cfg.latent_channels, lpb, th, tw, generator=generator).to(dev)
+            bias = F.pad(self.block_bias(tac_unit, obs["tactile_prev"], block),
+                         (0, cfg.blocks - block))
+        mask = self.attention_mask(sub, allowed, bias)
+        context = self.text_context(obs["text_tokens"].to(dev))
+        state = self.state_embedding(obs["state"].to(dev)[:, None])
+        clean_x = torch.cat(clean_x, dim=1)
+        zeros = torch.zeros(b, n_clean, device=dev)
+        caches = None
+        if use_cache:  # clean tokens read only clean tokens, so their k/v never change
+            _, caches = self.run_blocks(clean_x, zeros, context, angles[:n_clean],
+                                        mask[:, :, :n_clean, :n_clean])
+
+        sigmas = self.schedule.inference_sigmas(steps).tolist()
+        for s, s_next in zip(sigmas[:-1], sigmas[1:]):
+            t = torch.full((b, len(sub) - n_clean), s * cfg.train_levels, device=dev)
+            noisy_x = [self.embed_video(x_v)]
+            if parts.tactile:
+                noisy_x.append(self.embed_tactile(x_t))
+            noisy_x += [self.embed_action(x_a, t[:, : k_act]), state]
+            noisy_x = torch.cat(noisy_x, dim=1)
+            if use_cache:
+                feats, _ = self.run_blocks(noisy_x, t, context, angles[n_clean:],
+                                           mask[:, :, n_clean:], caches)
+            else:
+                feats, _ = self.run_blocks(torch.cat([clean_x, noisy_x], 1),
+                                           torch.cat([zeros, t], 1), context, angles, mask)
+                feats = feats[:, n_clean:]
+            g = sub.group[n_clean:]
+            v_v = self.unpatchify(self.head.head(feats[:, g == attn.VIDEO]), lpb, self.video_grid)
+            x_v = euler_step(x_v, v_v, s, s_next)
+            if parts.tactile:
+                v_t = self.unpatchify(self.tactile_head(feats[:, g == attn.FUTURE_TACTILE]), lpb,
+                                      self.tactile_grid)
+                x_t = euler_step(x_t, v_t, s, s_next)
+            x_a = euler_step(x_a, self.action_head(feats[:, g == attn.ACTION]), s, s_next)
+        return {"video": x_v, "tactile": x_t, "action_normalized": x_a,
+                "action": unnormalize(x_a, self.action_q01, self.action_q99)}
+
+    def set_normalization(self, stats: dict):
+        """stats: {'action_q01', 'action_q99', 'state_q01', 'state_q99'} arrays of D_a values."""
+        for key, value in stats.items():
+            getattr(self, key).copy_(torch.as_tensor(value, dtype=torch.float32))
+
+
+def count_parameters(model: nn.Module, backbone_only: bool = False) -> int:
+    """Parameters of the model (backbone_only: the Wan2.2 part, 4,999,787,712 in `full`)."""
+    return sum(p.numel() for name, p in model.named_parameters()
+               if not backbone_only or name.split(".")[0] in WAN_BACKBONE)

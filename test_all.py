@@ -1,0 +1,471 @@
+"""Tests: exact properties of the paper's formulas, masks and invariances, on the CPU in seconds."""
+
+import numpy as np
+import pytest
+import torch
+
+import attention as attn
+import proxy
+from tactile_wam import (PRESETS, VARIANTS, CausalVAE, Config, FlowSchedule, TactileWAM,
+                         check_batch, count_parameters, euler_step, example_batch, interpolate,
+                         mosaic, normalize, predict_x0, unnormalize, velocity_target)
+
+# ----------------------------------------------------------------------------- proxy Phi
+
+
+def _phi_by_hand(prev, cur, eps=1e-6):
+    """App. B written out with loops in numpy, one sensor at a time: (3, H, W) -> (6,)."""
+    def grey(x):
+        return 0.299 * x[0] + 0.587 * x[1] + 0.114 * x[2]
+
+    def grad(img):
+        h, w = img.shape
+        gx, gy = np.zeros_like(img), np.zeros_like(img)
+        for y in range(h):
+            for x in range(w):
+                right = img[y, x + 1] if x + 1 < w else 0.0
+                left = img[y, x - 1] if x > 0 else 0.0
+                down = img[y + 1, x] if y + 1 < h else 0.0
+                up = img[y - 1, x] if y > 0 else 0.0
+                gx[y, x], gy[y, x] = 0.5 * (right - left), 0.5 * (down - up)
+        return gx, gy
+
+    out = []
+    half = cur.shape[-1] // 2
+    for sl in (slice(0, half), slice(half, None)):
+        i0, i1 = grey(prev[..., sl]), grey(cur[..., sl])
+        gx, gy = grad(i1)
+        norm = np.sqrt(gx**2 + gy**2 + eps)
+        ux, uy = (i1 - i0) * gx / norm, (i1 - i0) * gy / norm
+        div = grad(ux)[0] + grad(uy)[1]
+        out += [ux.mean(), uy.mean(), div.mean()]
+    return np.array(out)
+
+
+def _texture(shift_x=0.0, shift_y=0.0, h=12, w=24):
+    """A smooth texture on both sensors, translated by (shift_x, shift_y) pixels."""
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+    xs = x % (w // 2)
+    img = 0.5 + 0.4 * np.sin(0.7 * (xs - shift_x)) * np.cos(0.5 * (y - shift_y))
+    return np.repeat(img[None], 3, axis=0)
+
+
+def test_phi_is_zero_without_change():
+    cur = torch.tensor(_texture())
+    assert torch.equal(proxy.phi(cur, cur), torch.zeros(6, dtype=cur.dtype))
+
+
+def test_phi_matches_hand_computation():
+    prev, cur = _texture(0.0), _texture(0.6, 0.3)
+    got = proxy.phi(torch.tensor(prev), torch.tensor(cur)).numpy()
+    np.testing.assert_allclose(got, _phi_by_hand(prev, cur), rtol=1e-10, atol=1e-12)
+
+
+def test_phi_sign_flips_with_shift_direction():
+    base = torch.tensor(_texture())
+    right = proxy.phi(base, torch.tensor(_texture(0.5)))
+    left = proxy.phi(base, torch.tensor(_texture(-0.5)))
+    # Within a sensor the response is the same up to sign for opposite small shifts.
+    assert abs(right[0]) > 1e-3 and abs(right[3]) > 1e-3
+    assert torch.sign(right[0]) == -torch.sign(left[0])
+    assert torch.sign(right[3]) == -torch.sign(left[3])
+
+
+def test_phi_keeps_sensors_apart():
+    prev = torch.tensor(_texture())
+    cur = prev.clone()
+    cur[..., 12:] = torch.tensor(_texture(0.5))[..., 12:]  # only the right sensor changes
+    f = proxy.phi(prev, cur)
+    assert torch.equal(f[:3], torch.zeros(3, dtype=f.dtype)) and f[3:].abs().sum() > 0
+
+
+def test_phi_is_differentiable():
+    prev = torch.tensor(_texture())
+    cur = torch.tensor(_texture(0.5)).requires_grad_()
+    proxy.phi(prev, cur).sum().backward()
+    assert torch.isfinite(cur.grad).all() and cur.grad.abs().sum() > 0
+
+
+def test_touch_bias_formula():
+    f = torch.tensor([[3.0, 4.0, 0, 0, 0, 0], [0.1, 0, 0, 0, 0, 0], [30.0, 40, 0, 0, 0, 0]])
+    b = proxy.touch_bias(f, alpha=2.0, theta=1.0, temperature=2.0, b_max=1.5)
+    expected = torch.tensor([min(2 * np.tanh((5 - 1) / 2), 1.5), 0.0, 1.5])
+    torch.testing.assert_close(b, expected.float())
+    assert not proxy.touch_bias(f.requires_grad_(), 1.0, 0.0, 1.0, 1.0).requires_grad
+
+
+def test_proxy_tensors_have_paper_shapes():
+    cfg = Config.preset("full")
+    frames = torch.rand(1, cfg.frames, 3, 8, 16)
+    assert proxy.transition_proxy(frames, cfg.blocks).shape == (1, 4, 8, 6)
+    f_obs = proxy.observed_proxy(frames, frames[:, 0], cfg.blocks, cfg.frames_per_block)
+    assert f_obs.shape == (1, 4, 6)
+    # Block 3's observed cue is Phi(I_{u_3 - 8}, I_{u_3}) with u_3 = 16: one jump, not a sum.
+    torch.testing.assert_close(f_obs[:, 2], proxy.phi(frames[:, 8], frames[:, 16]))
+    torch.testing.assert_close(proxy.transition_proxy(frames, 4)[:, 1, 0],
+                               proxy.phi(frames[:, 8], frames[:, 9]))
+
+
+def test_proxy_loss_is_weighted_smooth_l1():
+    a, b = torch.zeros(2, 4, 8, 6), torch.full((2, 4, 8, 6), 0.5)
+    assert proxy.proxy_loss(a, b).item() == pytest.approx(0.05 * 0.5 * 0.5**2)
+
+# ----------------------------------------------------------------------------- masks
+
+# Two blocks, one latent frame per block, one token per frame, one action per block:
+# clean video f0 f1 | noisy video f1 f2 | clean touch f0 f1 | noisy touch f1 f2 | a1 a2 | s1 s2
+NAMES = ["cv0", "cv1", "nv1", "nv2", "ct0", "ct1", "nt1", "nt2", "a1", "a2", "s1", "s2"]
+READS_VIDEOCLEAN = {
+    "cv0": "cv0", "cv1": "cv0 cv1",
+    "ct0": "cv0 ct0", "ct1": "cv0 cv1 ct0 ct1",
+    "nv1": "cv0 nv1 s1", "nv2": "cv0 cv1 nv2 s2",
+    "nt1": "cv0 ct0 nv1 nt1 a1 s1", "nt2": "cv0 cv1 ct0 ct1 nv2 nt2 a2 s2",
+    "a1": "cv0 ct0 nv1 nt1 a1 s1", "a2": "cv0 cv1 ct0 ct1 nv2 nt2 a2 s2",
+    "s1": "s1", "s2": "s2",
+}
+# Without VideoClean, video also reads the touch (and action) the block-causal rule admits.
+READS_NAIVE = {**READS_VIDEOCLEAN, "cv0": "cv0 ct0", "cv1": "cv0 cv1 ct0 ct1",
+               "nv1": "cv0 ct0 nv1 nt1 a1 s1", "nv2": "cv0 cv1 ct0 ct1 nv2 nt2 a2 s2"}
+
+
+def _small_layout():
+    return attn.token_layout(2, 1, 1, 1, 1)
+
+
+@pytest.mark.parametrize("videoclean, table", [(True, READS_VIDEOCLEAN), (False, READS_NAIVE)])
+def test_mask_matches_the_teacher_forcing_table(videoclean, table):
+    allowed = attn.build_mask(_small_layout(), videoclean)
+    for i, q in enumerate(NAMES):
+        got = {NAMES[j] for j in range(len(NAMES)) if allowed[i, j]}
+        assert got == set(table[q].split()), q
+
+
+def test_mask_properties_on_the_full_layout():
+    cfg = Config.preset("full")
+    with torch.device("meta"):
+        model = TactileWAM(cfg)
+    lay, allowed = model.layout, model.allowed
+    bq, bk = lay.block[:, None], lay.block[None, :]
+    noisy_q = ~lay.clean[:, None]
+    assert not (allowed & (bk > bq)).any()  # nothing sees the future
+    assert not (allowed & noisy_q & ~lay.clean[None] & (bk != bq)).any()  # other noisy blocks
+    assert not (allowed & lay.clean[:, None] & ~lay.clean[None]).any()  # clean reads clean only
+    video_q = (lay.group == attn.VIDEO)[:, None]
+    touch_k = ((lay.group == attn.TACTILE_HISTORY) | (lay.group == attn.FUTURE_TACTILE))[None]
+    assert not (allowed & video_q & touch_k).any()  # Eq. 10
+    assert allowed.diagonal().all()
+    naive = attn.build_mask(lay, videoclean=False)
+    assert (naive & video_q & touch_k).any()
+    assert len(lay) == 7 * 50 + 8 * 50 + 7 * 50 + 8 * 50 + 96 + 4
+
+
+def test_bias_touches_only_action_to_touch_of_the_same_block():
+    lay = attn.token_layout(3, 2, 2, 3, 4)
+    b = torch.tensor([[0.5, 1.0, 1.5]])
+    bias = attn.bias_matrix(lay, b, latents_per_block=2)[0]
+    rows, cols = bias.nonzero(as_tuple=True)
+    assert (lay.group[rows] == attn.ACTION).all()
+    assert ((lay.group[cols] == attn.FUTURE_TACTILE) | (lay.group[cols] == attn.TACTILE_HISTORY)
+            ).all()
+    for r, c in zip(rows.tolist(), cols.tolist()):
+        i = lay.block[r].item()
+        assert bias[r, c] == b[0, i - 1]
+        if lay.group[c] == attn.FUTURE_TACTILE:
+            assert lay.block[c] == i
+        else:  # the clean touch at the anchor u_i: the newest clean latent it may read
+            assert lay.frame[c] == (i - 1) * 2
+    allowed = attn.build_mask(lay, videoclean=True)
+    assert allowed[rows, cols].all()  # the bias only strengthens admitted connections
+    # Every action query of block i gets it on all 2 * 3 touch tokens of its block's time.
+    assert len(rows) == 3 * 4 * (2 * 3 + 3)
+
+
+def test_flex_attention_matches_sdpa():
+    pytest.importorskip("torch.nn.attention.flex_attention")
+    torch.manual_seed(0)
+    lay = attn.token_layout(2, 1, 4, 4, 3)
+    n = len(lay)
+    q, k, v = (torch.randn(2, 2, n, 16) for _ in range(3))
+    bias = attn.bias_matrix(lay, torch.tensor([[0.3, 0.7], [1.0, 0.0]]), 1)
+    mask = attn.additive_mask(attn.build_mask(lay, True), bias)
+    try:
+        flex = attn.attend(q, k, v, mask, "flex")
+    except Exception as err:  # FlexAttention needs a compiler toolchain on some CPUs
+        pytest.skip(f"FlexAttention unavailable here: {err}")
+    torch.testing.assert_close(flex, attn.attend(q, k, v, mask, "sdpa"), atol=1e-5, rtol=1e-5)
+
+# ----------------------------------------------------------------------------- VAE and images
+
+
+def test_vae_is_causal_and_first_frame_alone():
+    torch.manual_seed(0)
+    vae = CausalVAE(4, 4, 8)
+    x = torch.randn(1, 3, 9, 16, 16)
+    z = vae.encode(x)
+    assert z.shape == (1, 4, 3, 4, 4)
+    y = x.clone()
+    y[:, :, 5:] = torch.randn_like(y[:, :, 5:])  # frames 5..8 form latent 2
+    torch.testing.assert_close(vae.encode(y)[:, :, :2], z[:, :, :2], rtol=0, atol=0)
+    y[:, :, 1:] = 0  # latent 0 sees frame 0 only
+    torch.testing.assert_close(vae.encode(y)[:, :, :1], z[:, :, :1], rtol=0, atol=0)
+    assert vae.decode(z).shape == x.shape
+
+
+def test_frozen_vae_passes_gradients_to_its_inputs_only():
+    cfg = Config.preset("tiny")
+    model = TactileWAM(cfg)
+    model.vae.freeze()
+    model.train()
+    assert not model.vae.training and not any(p.requires_grad for p in model.vae.parameters())
+    z = torch.randn(1, cfg.latent_channels, 2, 4, 8, requires_grad=True)
+    model.vae.decode(z).sum().backward()
+    assert z.grad.abs().sum() > 0
+    assert all(p.grad is None for p in model.vae.parameters())
+
+
+def test_mosaic_concatenates_then_resizes_the_whole():
+    left = torch.zeros(1, 3, 8, 8, dtype=torch.uint8)
+    right = torch.full((1, 3, 8, 8), 255, dtype=torch.uint8)
+    m = mosaic(left, right, (4, 5))
+    assert m.shape == (1, 3, 4, 5)
+    assert (m[..., :2] == 0).all() and (m[..., 3:] == 1).all()
+    # Output column 2 samples input x = 7.5, across the seam: the mosaic was resized as one.
+    torch.testing.assert_close(m[..., 2], torch.full((1, 3, 4), 0.5))
+
+# ----------------------------------------------------------------------------- flow matching
+
+
+def test_flow_matching_formulas():
+    torch.manual_seed(0)
+    x0, eps, s = torch.randn(5, 3), torch.randn(5, 3), torch.rand(5, 1)
+    xs = interpolate(x0, eps, s)
+    torch.testing.assert_close(xs, (1 - s) * x0 + s * eps)
+    v = velocity_target(x0, eps)
+    torch.testing.assert_close(v, eps - x0)
+    torch.testing.assert_close(predict_x0(xs, v, s), x0)
+    # With the exact velocity the path is straight: Euler lands on x0 from pure noise.
+    x, sigmas = eps.clone(), FlowSchedule(1000, 5.0).inference_sigmas(7).tolist()
+    for a, b in zip(sigmas[:-1], sigmas[1:]):
+        x = euler_step(x, v, a, b)
+    torch.testing.assert_close(x, x0)
+
+
+def test_schedule_weights_have_unit_mean():
+    sched = FlowSchedule(1000, 5.0)
+    assert len(sched.sigmas) == 1000
+    assert sched.weights.mean().item() == pytest.approx(1.0, abs=1e-6)
+    assert sched.sigmas.max() == 1.0 and sched.sigmas.min() > 0
+
+
+def test_normalization_round_trip_and_zero_range():
+    q01, q99 = torch.tensor([0.0, -2.0, 1.0]), torch.tensor([1.0, 2.0, 1.0])
+    x = torch.tensor([[0.25, 1.0, 7.0], [5.0, -9.0, 1.0]])
+    y = normalize(x, q01, q99)
+    torch.testing.assert_close(y, torch.tensor([[-0.5, 0.5, 7.0], [1.0, -1.0, 1.0]]))
+    torch.testing.assert_close(unnormalize(y[:1], q01, q99), x[:1])
+
+# ----------------------------------------------------------------------------- presets
+
+
+def test_full_preset_on_meta():
+    cfg = Config.preset("full")
+    assert (cfg.frames, cfg.latent_frames, cfg.blocks, cfg.latents_per_block) == (33, 9, 4, 2)
+    assert (cfg.actions_per_block, cfg.action_dim, cfg.latent_channels) == (24, 8, 48)
+    assert (cfg.image_size, cfg.spatial_factor, cfg.text_dim) == ((160, 320), 16, 4096)
+    with torch.device("meta"):
+        model = TactileWAM(cfg)
+    assert count_parameters(model, backbone_only=True) == 4_999_787_712  # Wan2.2-TI2V-5B
+    assert 4.8e9 < count_parameters(model) < 5.3e9
+    sd = model.state_dict()
+    assert sd["patch_embedding.weight"].shape == (3072, 48, 1, 2, 2)
+    assert sd["blocks.29.ffn.0.weight"].shape == (14336, 3072)
+    assert sd["blocks.0.self_attn.norm_q.weight"].shape == (3072,)
+    assert sd["blocks.0.modulation"].shape == (1, 6, 3072)
+    assert sd["head.head.weight"].shape == (192, 3072)
+    assert sd["tactile_embedding.weight"].shape == (3072, 192)
+    assert sd["action_time.0.weight"].shape == (3072, 6144)
+    assert sd["action_head.0.weight"].shape == (1024, 3072)
+    assert all(p.is_meta for p in model.parameters())
+
+
+def test_tiny_preset_parameter_count():
+    model = TactileWAM(Config.preset("tiny"))
+    assert 1.0e6 < count_parameters(model) < 2.0e6  # PRESETS comment
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="variant"):
+        Config.preset("tiny", variant="nope")
+    with pytest.raises(ValueError, match="preset"):
+        Config.preset("huge")
+    with pytest.raises(ValueError, match="image_size"):
+        Config.preset("tiny", image_size=(30, 64))
+
+
+def test_variants_are_the_papers():
+    assert set(VARIANTS) == {"rgb", "naive", "videoclean", "full", "no_videoclean", "force_only",
+                             "bias_only"}
+    rgb = TactileWAM(Config.preset("tiny", variant="rgb"))
+    assert not hasattr(rgb, "tactile_embedding")
+    assert not ((rgb.layout.group == attn.TACTILE_HISTORY)
+                | (rgb.layout.group == attn.FUTURE_TACTILE)).any()
+
+# ----------------------------------------------------------------------------- batch contract
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_example_batch_is_valid_and_gives_every_log(variant):
+    cfg = Config.preset("tiny", variant=variant)
+    batch = example_batch(cfg)
+    assert check_batch(cfg, batch) == 2
+    torch.manual_seed(0)
+    loss, logs = TactileWAM(cfg).loss(batch)
+    assert torch.isfinite(loss)
+    for key in ["video", "tactile", "action", "proxy", "video/block1", "video/block2",
+                "action/block1", "action/block2"]:
+        assert isinstance(logs[key], float), key
+
+
+def test_example_batch_fits_the_full_preset():
+    cfg = Config.preset("full")
+    assert check_batch(cfg, example_batch(cfg, batch_size=1)) == 1
+
+
+@pytest.mark.parametrize("key, change, message", [
+    ("video", None, "missing 'video'"),
+    ("state", torch.zeros(2, 3, 8), "state"),
+    ("action", torch.full((2, 8, 8), float("nan")), "NaN"),
+    ("action", torch.full((2, 8, 8), 2.0), r"\[-1.0, 1.0\]"),
+    ("text_tokens", torch.zeros(2, 32, dtype=torch.int32), "text_tokens"),
+    ("tactile", torch.zeros(2, 9, 1, 32, 64, dtype=torch.uint8), "tactile"),
+])
+def test_bad_batches_raise_value_errors(key, change, message):
+    cfg = Config.preset("tiny")
+    batch = example_batch(cfg)
+    if change is None:
+        del batch[key]
+    else:
+        batch[key] = change
+    with pytest.raises(ValueError, match=message):
+        TactileWAM(cfg).loss(batch)
+
+# ----------------------------------------------------------------------------- the model
+
+
+def _losses(model, batch, seed=0):
+    torch.manual_seed(seed)
+    return model.loss(batch)[1]
+
+
+def _replace_touch(batch):
+    other = example_batch(Config.preset("tiny"), seed=7)
+    return {**batch, "tactile": other["tactile"], "tactile_prev": other["tactile_prev"]}
+
+
+@pytest.mark.parametrize("variant", ["videoclean", "full"])
+def test_videoclean_makes_video_independent_of_touch(variant):
+    torch.manual_seed(1)
+    model = TactileWAM(Config.preset("tiny", variant=variant))
+    _train_a_little(model)
+    batch = example_batch(model.cfg)
+    a, b = _losses(model, batch), _losses(model, _replace_touch(batch))
+    assert a["video"] == b["video"]
+    assert a["video/block1"] == b["video/block1"] and a["video/block2"] == b["video/block2"]
+    assert a["action"] != b["action"]
+
+
+def test_naive_video_depends_on_touch():
+    torch.manual_seed(1)
+    model = TactileWAM(Config.preset("tiny", variant="naive"))
+    _train_a_little(model)
+    batch = example_batch(model.cfg)
+    assert _losses(model, batch)["video"] != _losses(model, _replace_touch(batch))["video"]
+
+
+def _train_a_little(model, steps=3):
+    """A few steps so the zero-initialised output layers and gates carry signal."""
+    model.vae.freeze()
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2)
+    batch = example_batch(model.cfg, seed=3)
+    for _ in range(steps):
+        loss, _ = model.loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+
+def test_earlier_blocks_do_not_see_the_last_block():
+    torch.manual_seed(2)
+    cfg = Config.preset("tiny", blocks=3)
+    model = TactileWAM(cfg)
+    _train_a_little(model)
+    batch = example_batch(cfg)
+    other = example_batch(cfg, seed=9)
+    first_last = 1 + (cfg.blocks - 1) * cfg.frames_per_block
+    changed = dict(batch)
+    for key in ("video", "tactile"):
+        changed[key] = batch[key].clone()
+        changed[key][:, first_last:] = other[key][:, first_last:]
+    k = (cfg.blocks - 1) * cfg.actions_per_block
+    changed["action"] = batch["action"].clone()
+    changed["action"][:, k:] = other["action"][:, k:]
+    a, b = _losses(model, batch), _losses(model, changed)
+    for c in range(1, cfg.blocks):
+        assert a[f"video/block{c}"] == b[f"video/block{c}"]
+        assert a[f"action/block{c}"] == b[f"action/block{c}"]
+    assert a[f"video/block{cfg.blocks}"] != b[f"video/block{cfg.blocks}"]
+
+
+def test_cached_sampling_equals_recomputing_the_past():
+    torch.manual_seed(3)
+    cfg = Config.preset("tiny")
+    model = TactileWAM(cfg)
+    _train_a_little(model)
+    model.eval()
+    batch = example_batch(cfg)
+    for block in (1, 2):
+        n = 1 + (block - 1) * cfg.frames_per_block
+        obs = {"video": batch["video"][:, :n], "tactile": batch["tactile"][:, :n],
+               "tactile_prev": batch["tactile_prev"], "state": batch["state"][:, block - 1],
+               "text_tokens": batch["text_tokens"]}
+        out = [model.sample(obs, block, steps=3, use_cache=cache,
+                            generator=torch.Generator().manual_seed(0)) for cache in (True, False)]
+        for key in ("video", "tactile", "action"):
+            torch.testing.assert_close(out[0][key], out[1][key], atol=1e-5, rtol=1e-5)
+        assert out[0]["action"].shape == (2, cfg.actions_per_block, cfg.action_dim)
+        assert out[0]["video"].shape == (2, cfg.latent_channels, 1, 4, 8)
+
+
+def test_sample_returns_unnormalised_actions():
+    torch.manual_seed(4)
+    cfg = Config.preset("tiny")
+    model = TactileWAM(cfg).eval()
+    model.set_normalization({"action_q01": torch.zeros(8), "action_q99": torch.full((8,), 4.0)})
+    batch = example_batch(cfg)
+    obs = {"video": batch["video"][:, :1], "tactile": batch["tactile"][:, :1],
+           "tactile_prev": batch["tactile_prev"], "state": batch["state"][:, 0],
+           "text_tokens": batch["text_tokens"]}
+    out = model.sample(obs, 1, steps=2)
+    torch.testing.assert_close(out["action"], (out["action_normalized"] + 1) * 2)
+
+
+def test_tiny_model_overfits_one_batch():
+    torch.manual_seed(0)
+    cfg = Config.preset("tiny")
+    model = TactileWAM(cfg)
+    model.vae.freeze()
+    batch = example_batch(cfg, batch_size=2)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-3)
+    gen = torch.Generator().manual_seed(0)
+    history = []
+    for _ in range(150):
+        loss, _ = model.loss(batch, generator=gen)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        history.append(loss.item())
+    assert np.mean(history[-15:]) < 0.5 * np.mean(history[:15])
+
+
+def test_presets_table_is_documented():
+    assert set(PRESETS) == {"tiny", "full"}
