@@ -373,10 +373,6 @@ class FlowSchedule(nn.Module):
         self.register_buffer("weights", w / w.mean(), persistent=False)
         self.shift = shift
 
-    def sample_levels(self, shape, generator=None):
-        idx = torch.randint(0, len(self.sigmas), shape, generator=generator)
-        return self.sigmas[idx.to(self.sigmas.device)], self.weights[idx.to(self.sigmas.device)]
-
     def inference_sigmas(self, steps: int) -> torch.Tensor:
         return shift_sigma(torch.linspace(1, 0, steps + 1), self.shift)
 
@@ -667,7 +663,31 @@ class TactileWAM(nn.Module):
 
     # ------------------------------------------------------------------ training
 
-    def loss(self, batch: dict, generator: torch.Generator | None = None) -> tuple:
+    def forward(self, batch: dict, generator: torch.Generator | None = None,
+                noise: dict | None = None) -> tuple:
+        """forward(batch) -> (loss, logs), so DDP and FSDP wrappers see the training call."""
+        return self.loss(batch, generator, noise)
+
+    def draw_noise(self, batch_size: int, generator: torch.Generator | None = None) -> dict:
+        """The random draws of one loss call: block noise levels and Gaussian noise (CPU).
+
+        Drawn apart from loss() so that data-parallel ranks can draw the global batch's noise
+        and take their slice, which makes N processes match one.
+        """
+        cfg = self.cfg
+        idx = torch.randint(0, cfg.train_levels, (batch_size, cfg.blocks), generator=generator)
+        lat = (batch_size, cfg.latent_channels, cfg.blocks * cfg.latents_per_block)
+        noise = {"level": idx,
+                 "video": torch.randn(*lat, *cfg.latent_hw(cfg.image_size), generator=generator),
+                 "action": torch.randn(batch_size, cfg.actions, cfg.action_dim,
+                                       generator=generator)}
+        if cfg.parts.tactile:
+            noise["tactile"] = torch.randn(*lat, *cfg.latent_hw(cfg.tactile_size),
+                                           generator=generator)
+        return noise
+
+    def loss(self, batch: dict, generator: torch.Generator | None = None,
+             noise: dict | None = None) -> tuple:
         """Flow-matching losses (Eq. 3, 16) and the proxy loss (Eq. 15) on one batch.
 
         Batch keys (B = batch size, T = cfg.frames = 1 + 4 C L, K = C * actions_per_block):
@@ -681,6 +701,7 @@ class TactileWAM(nn.Module):
         Frames of any size are resized bilinearly to cfg.image_size / cfg.tactile_size.
         Optional video_latents / tactile_latents (B, z, 1 + C L, h, w) are the frozen VAE's
         encodings of those frames, precomputed once to skip the encoder at every step.
+        noise: the draws from draw_noise() (default: drawn here from `generator`).
         Returns (loss, logs) with float logs video, tactile, action, proxy (unweighted
         SmoothL1) and video/block{c}, action/block{c} for c = 1..C.
         """
@@ -693,9 +714,10 @@ class TactileWAM(nn.Module):
         zv = zv.to(dev)
 
         # One noise level per causal block, shared by its video, tactile and action targets.
-        sigma, weight = self.schedule.sample_levels((b, c), generator)  # (B, C)
-        eps_v = torch.randn(zv[:, :, 1:].shape, generator=generator).to(dev)
-        eps_a = torch.randn(batch["action"].shape, generator=generator).to(dev)
+        noise = noise or self.draw_noise(b, generator)
+        level = noise["level"].to(dev)
+        sigma, weight = self.schedule.sigmas[level], self.schedule.weights[level]  # (B, C)
+        eps_v, eps_a = noise["video"].to(dev), noise["action"].to(dev)
         s_lat = sigma.repeat_interleave(lpb, dim=1)[:, None, :, None, None]  # (B, 1, C L, 1, 1)
         s_act = sigma.repeat_interleave(cfg.actions_per_block, dim=1)[..., None]  # (B, K, 1)
         action = batch["action"].to(dev)
@@ -707,8 +729,7 @@ class TactileWAM(nn.Module):
         parts_x = [self.embed_video(zv[:, :, :last_clean]), self.embed_video(xt_v)]
         bias = None
         if parts.tactile:
-            eps_t_shape = (b, cfg.latent_channels, c * lpb, *cfg.latent_hw(cfg.tactile_size))
-            eps_t = torch.randn(eps_t_shape, generator=generator).to(dev)
+            eps_t = noise["tactile"].to(dev)
             zt, tac_unit = batch.get("tactile_latents"), to_unit(batch["tactile"].to(dev),
                                                                  cfg.tactile_size)
             zt = (self.encode(batch["tactile"], cfg.tactile_size)[0] if zt is None else zt).to(dev)

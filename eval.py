@@ -1,0 +1,247 @@
+"""Evaluate a policy on a task with a fixed trial count and fixed seeds: success k/N.
+
+    python eval.py --task peg                    # newest checkpoint trained on peg, 50 trials
+    python eval.py --task peg --policy expert    # reference rows: expert, random
+    python eval.py --task peg --dim --trials 20 --ckpt runs/peg-full-tiny/ckpt.pt
+
+The model policy predicts a block (video, touch, action chunk), executes the chunk (or its first
+--execute actions) and replans, with the clean past of its window as context (paper Sec. 5).
+Writes a JSON of per-trial outcomes and an MP4 of the first rollout next to the checkpoint.
+"""
+
+import argparse
+import glob
+import json
+import math
+import os
+import sys
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from tactile_wam import normalize, tokenize
+
+EVAL_SEED_BASE = 7_000_000  # trial i resets with seed EVAL_SEED_BASE + i; demos never use these
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple:
+    """95 % Wilson score interval of a success rate k / n."""
+    if n == 0:
+        return 0.0, 0.0
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def newest_checkpoint(task: str) -> str | None:
+    """The most recently written runs/*/ckpt.pt that was trained on `task`."""
+    import train
+
+    found = []
+    for path in glob.glob(os.path.join(train.RUN_DIR, "*", "ckpt.pt")):
+        cfg_path = os.path.join(os.path.dirname(path), "config.json")
+        try:
+            with open(cfg_path) as f:
+                tasks = json.load(f)["args"]["tasks"].split(",")
+        except (OSError, KeyError, ValueError):
+            continue
+        if task in tasks:
+            found.append((os.path.getmtime(path), path))
+    return max(found)[1] if found else None
+
+
+def chw(img: np.ndarray) -> torch.Tensor:
+    """(H, W, 3) uint8 -> (1, 1, 3, H, W)."""
+    return torch.from_numpy(np.ascontiguousarray(np.moveaxis(img, -1, 0)))[None, None]
+
+
+class WAMPolicy:
+    """Closed-loop Tactile-WAM policy: predict a block, execute its chunk, replan.
+
+    Within a window of C blocks the frames observed since its start are the clean past; after
+    C blocks (or a prefix execution) a new window starts at the current frame.
+    """
+
+    def __init__(self, model, instruction: str, execute: int | None = None,
+                 steps: int | None = None, use_cache: bool = True, decode: bool = False):
+        cfg = model.cfg
+        self.model, self.cfg = model, cfg
+        self.k = cfg.actions_per_block
+        self.execute = min(execute or self.k, self.k)
+        self.stride = max(1, cfg.actions_per_block // cfg.frames_per_block)
+        self.steps, self.use_cache, self.decode = steps, use_cache, decode
+        self.text = tokenize([instruction], cfg.text_len)
+
+    def reset(self, seed: int):
+        self.obs, self.queue, self.start = [], [], 0
+        self.generator = torch.Generator().manual_seed(seed)
+        self.predicted = None  # decoded (rgb, tactile) frames of the current block, for videos
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        self.obs.append(obs)
+        if not self.queue:
+            self.plan()
+        return self.queue.pop(0)
+
+    def plan(self):
+        cfg, now = self.cfg, len(self.obs) - 1
+        done = now - self.start  # control steps since the window started
+        block = done // self.k + 1
+        if done % self.k or block > cfg.blocks:
+            self.start, block = now, 1
+        window = self.obs[self.start : now + 1 : self.stride]
+        prev = self.obs[max(self.start - self.stride * cfg.frames_per_block, 0)]
+        m = self.model
+        ctx = {
+            "video": torch.cat([chw(o["rgb"]) for o in window], dim=1),
+            "tactile": torch.cat([chw(o["tactile"]) for o in window], dim=1),
+            "tactile_prev": chw(prev["tactile"])[:, 0],
+            "state": normalize(torch.from_numpy(self.obs[-1]["state"]).float()[None],
+                               m.state_q01, m.state_q99),
+            "text_tokens": self.text,
+        }
+        out = m.sample(ctx, block, steps=self.steps, use_cache=self.use_cache,
+                       generator=self.generator)
+        actions = out["action"][0, : self.execute, :7].clamp(-1, 1).numpy()
+        self.queue = list(actions.astype(np.float32))
+        if self.decode:
+            self.predicted = self._decode(ctx, out)
+
+    @torch.no_grad()
+    def _decode(self, ctx, out) -> list:
+        """The predicted block decoded to frames: [(rgb, tactile) uint8 (H, W, 3)] per step."""
+        m, cfg, frames = self.model, self.cfg, []
+        for key, size in (("video", cfg.image_size), ("tactile", cfg.tactile_size)):
+            if out[key] is None:
+                frames.append(None)
+                continue
+            past, _ = m.encode(ctx[key], size)
+            dec = m.vae.decode(torch.cat([past, out[key]], dim=2))[0, :, -cfg.frames_per_block:]
+            img = ((dec.clamp(-1, 1) + 1) * 127.5).round().byte().permute(1, 2, 3, 0).numpy()
+            frames.append(np.repeat(img, self.stride, axis=0))
+        return frames
+
+
+def random_policy(seed: int):
+    rng = np.random.default_rng(seed)
+    return lambda obs: rng.uniform(-1, 1, 7).astype(np.float32)
+
+
+def tile(obs: dict, predicted, step: int, scale: int = 4) -> np.ndarray:
+    """One video frame: real RGB and touch on top, the model's predicted ones below."""
+    import cv2
+
+    def up(img):
+        return cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+
+    real = np.concatenate([up(obs["rgb"]), up(obs["tactile"])], axis=1)
+    rows = [real]
+    if predicted is not None:
+        pred = [p[min(step, len(p) - 1)] if p is not None else np.zeros_like(r)
+                for p, r in zip(predicted, (obs["rgb"], obs["tactile"]))]
+        rows.append(np.concatenate([up(pred[0]), up(pred[1])], axis=1))
+    frame = np.concatenate(rows, axis=0)
+    for i, label in enumerate(["real: rgb | touch", "predicted: rgb | touch"][: len(rows)]):
+        cv2.putText(frame, label, (4, 12 + i * real.shape[0]), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+                    (255, 255, 255), 1, cv2.LINE_AA)
+    return cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)
+
+
+def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execute=None,
+               steps=None, video_path=None, size=(32, 64)) -> list:
+    """Run `trials` episodes on seeds EVAL_SEED_BASE + i; returns per-trial outcome dicts."""
+    import cv2
+
+    import envs
+
+    env = envs.make(task, dim=dim, rgb_size=size, tactile_size=size)
+    wam = WAMPolicy(model, env.instruction, execute, steps) if policy == "model" else None
+    results, writer = [], None
+    for i in tqdm(range(trials), desc=f"eval {task} {policy}", leave=False):
+        seed = EVAL_SEED_BASE + i
+        obs, info = env.reset(seed=seed)
+        if policy == "model":
+            wam.reset(seed)
+            wam.decode = video_path is not None and i == 0
+            act = wam
+        elif policy == "expert":
+            act = envs.expert_policy(env)
+        else:
+            act = random_policy(seed)
+        done, t = False, 0
+        while not done:
+            a = act(obs)
+            if i == 0 and video_path:
+                if writer is None:
+                    h, w = tile(obs, wam.predicted if wam else None, 0).shape[:2]
+                    writer = cv2.VideoWriter(video_path, cv2.VideoWriter_fourcc(*"mp4v"),
+                                             env.control_hz, (w, h))
+                since = (len(wam.obs) - 1 - wam.start) % wam.k if wam else 0
+                writer.write(tile(obs, wam.predicted if wam else None, since))
+            obs, _, terminated, truncated, info = env.step(a)
+            done, t = terminated or truncated, t + 1
+        results.append({"seed": seed, "success": bool(info["success"]), "steps": t})
+    if writer is not None:
+        writer.release()
+    env.close()
+    return results
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--task", default="peg")
+    p.add_argument("--policy", default="model", choices=["model", "expert", "random"])
+    p.add_argument("--ckpt", help="default: the newest runs/*/ckpt.pt trained on --task")
+    p.add_argument("--trials", type=int, default=50)
+    p.add_argument("--dim", action="store_true", help="dim light and camera noise")
+    p.add_argument("--execute", type=int, help="actions executed per chunk (default: all)")
+    p.add_argument("--steps", type=int, help="Euler steps per block (default: the preset's)")
+    p.add_argument("--weights", default="ema", choices=["ema", "raw"])
+    p.add_argument("--out", help="JSON path (default: beside the checkpoint, or runs/)")
+    p.add_argument("--no-video", action="store_true")
+    args = p.parse_args(argv)
+    # A policy call is a batch of one: overhead-bound, and more threads only contend.
+    torch.set_num_threads(1)
+
+    import train
+
+    model, out_dir, size, name = None, train.RUN_DIR, (32, 64), args.policy
+    if args.policy == "model":
+        ckpt_path = args.ckpt or newest_checkpoint(args.task)
+        if ckpt_path is None or not os.path.exists(ckpt_path):
+            print(f"no checkpoint trained on {args.task!r} under {train.RUN_DIR}/: run\n"
+                  f"    python train.py --tiny --tasks {args.task}\n"
+                  f"or pass --ckpt PATH (or --policy expert|random)", file=sys.stderr)
+            return 1
+        ckpt = train.load_checkpoint(ckpt_path)
+        model = train.model_from_checkpoint(ckpt, args.weights)
+        overlap = set(ckpt.get("train_seeds", [])) & {EVAL_SEED_BASE + i for i in
+                                                      range(args.trials)}
+        if overlap:
+            raise ValueError(f"evaluation seeds {sorted(overlap)} were used for training")
+        out_dir, size = os.path.dirname(ckpt_path), model.cfg.image_size
+        name = f"{args.weights}"
+        print(f"checkpoint {ckpt_path} (step {ckpt['step']}, variant {model.cfg.variant}, "
+              f"{args.weights} weights)")
+    suffix = f"{args.task}-{name}{'-dim' if args.dim else ''}"
+    video = None if args.no_video else os.path.join(out_dir, f"rollout-{suffix}.mp4")
+    os.makedirs(out_dir, exist_ok=True)
+    results = run_trials(args.task, args.policy, args.trials, args.dim, model, args.execute,
+                         args.steps, video, size)
+    k, n = sum(r["success"] for r in results), len(results)
+    lo, hi = wilson(k, n)
+    line = f"{args.task}: {k}/{n} ({100 * k / n:.0f}%, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%)"
+    print(line)
+    out = args.out or os.path.join(out_dir, f"eval-{suffix}.json")
+    with open(out, "w") as f:
+        json.dump({"task": args.task, "policy": args.policy, "dim": args.dim, "summary": line,
+                   "successes": k, "trials": n, "ckpt": args.ckpt, "results": results}, f,
+                  indent=1)
+    print(f"wrote {out}" + (f" and {video}" if video else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,446 @@
+"""Train Tactile-WAM end to end: demos -> frozen VAE -> normalisation -> WAM (paper App. B).
+
+    python train.py --tiny                          # peg, variant full, about 15 min on 2 cores
+    python train.py --tiny --tasks peg,lift --variant rgb
+    torchrun --nproc_per_node=2 train.py --tiny     # DDP (gloo on CPU, NCCL on CUDA)
+    torchrun --nproc_per_node=8 train.py --full --fsdp
+
+Writes runs/<name>/: ckpt.pt (model, EMA, optimiser, scheduler, step, config, normalisation),
+config.json, log.jsonl and loss.png. Demos and the pretrained VAE are cached under data/.
+"""
+
+import argparse
+import copy
+import glob
+import hashlib
+import json
+import math
+import os
+import time
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from tactile_wam import Config, TactileWAM, normalize, tokenize, to_unit, vae_input
+
+SEED = 42
+DATA_DIR = "data"
+RUN_DIR = "runs"
+# What a preset trains by default; every value can be overridden on the command line.
+TRAIN_DEFAULTS = {
+    "tiny": dict(episodes=100, steps=4000, batch_size=8, lr=1e-3, vae_steps=600, ema=0.999),
+    "full": dict(episodes=800, steps=60000, batch_size=1, lr=1e-5, vae_steps=0, ema=0.9999),
+}
+
+
+def log0(*args):
+    if not dist.is_initialized() or dist.get_rank() == 0:
+        print(*args, flush=True)
+
+# ----------------------------------------------------------------------------- data
+
+
+def demos(task: str, episodes: int, seed: int, size: tuple) -> list:
+    """Expert demonstrations for `task`, collected once and cached under data/."""
+    import envs
+
+    out = os.path.join(DATA_DIR, f"{task}-{episodes}ep-seed{seed}-{size[0]}x{size[1]}")
+    paths = sorted(glob.glob(os.path.join(out, "*.npz")))
+    if len(paths) != episodes:
+        paths = envs.collect(task, episodes, seed, out, rgb_size=size, tactile_size=size)
+    return [dict(np.load(p)) for p in paths]
+
+
+class Windows:
+    """Training windows of cfg.frames frames cut from episodes, one per start step.
+
+    One frame per `stride` control steps, stride = actions_per_block / frames_per_block, so a
+    block of 4 L frames holds one chunk of actions. Past the episode end the last frame is
+    repeated and the actions are masked out.
+    """
+
+    def __init__(self, episodes: list, cfg: Config, stats: dict, text_len: int):
+        self.cfg, self.episodes = cfg, episodes
+        self.stride = max(1, cfg.actions_per_block // cfg.frames_per_block)
+        self.index = [(e, t) for e, ep in enumerate(episodes) for t in range(len(ep["action"]))]
+        self.stats = {k: torch.as_tensor(v) for k, v in stats.items()}
+        self.texts = tokenize([str(ep["instruction"]) for ep in episodes], text_len)
+        self.latents = None
+
+    def __len__(self):
+        return len(self.index)
+
+    def _one(self, e: int, t: int) -> dict:
+        cfg, ep = self.cfg, self.episodes[e]
+        n_obs, n_act = len(ep["rgb"]), len(ep["action"])
+        steps = t + self.stride * np.arange(cfg.frames)
+        frames = np.minimum(steps, n_obs - 1)
+        prev = max(t - self.stride * cfg.frames_per_block, 0)
+        acts = t + np.arange(cfg.actions)
+        valid = acts < n_act
+        action = np.where(valid[:, None], ep["action"][np.minimum(acts, n_act - 1)], 0)
+        mask = valid[:, None] & ep["action_mask"][None]
+        anchors = np.minimum(t + self.stride * cfg.frames_per_block * np.arange(cfg.blocks),
+                             n_obs - 1)
+
+        def img(x):
+            return torch.from_numpy(np.ascontiguousarray(np.moveaxis(x, -1, -3)))
+
+        return {
+            "video": img(ep["rgb"][frames]), "tactile": img(ep["tactile"][frames]),
+            "tactile_prev": img(ep["tactile"][prev]),
+            "state": torch.from_numpy(ep["state"][anchors]).float(),
+            "action": torch.from_numpy(action).float(), "action_mask": torch.from_numpy(mask),
+            "text_tokens": self.texts[e],
+        }
+
+    def batch(self, indices) -> dict:
+        items = [self._one(*self.index[i]) for i in indices]
+        out = {k: torch.stack([it[k] for it in items]) for k in items[0]}
+        s = self.stats
+        out["state"] = normalize(out["state"], s["state_q01"], s["state_q99"])
+        out["action"] = normalize(out["action"], s["action_q01"], s["action_q99"]) \
+            * out["action_mask"]
+        if self.latents is not None:
+            idx = torch.as_tensor(indices)
+            out.update({k: v[idx] for k, v in self.latents.items()})
+        return out
+
+    @torch.no_grad()
+    def encode_all(self, model: TactileWAM, chunk: int = 64):
+        """Latents of every window from the frozen VAE, computed once instead of every step."""
+        cfg, lat = model.cfg, {"video_latents": [], "tactile_latents": []}
+        for lo in tqdm(range(0, len(self), chunk), desc="encode windows", leave=False,
+                       disable=dist.is_initialized() and dist.get_rank() > 0):
+            b = self.batch(range(lo, min(lo + chunk, len(self))))
+            lat["video_latents"].append(model.encode(b["video"], cfg.image_size)[0].cpu())
+            if cfg.parts.tactile:
+                lat["tactile_latents"].append(model.encode(b["tactile"], cfg.tactile_size)[0].cpu())
+        self.latents = {k: torch.cat(v) for k, v in lat.items() if v}
+
+
+def fit_normalization(episodes: list) -> dict:
+    """App. B: 1st / 99th percentiles of each valid action and state dim (padding: 0, 0)."""
+    stats = {}
+    for key in ("action", "state"):
+        x = np.concatenate([ep[key] for ep in episodes]).astype(np.float64)
+        valid = np.any([ep[f"{key}_mask"] for ep in episodes], axis=0)
+        q01, q99 = np.percentile(x, 1, axis=0), np.percentile(x, 99, axis=0)
+        stats[f"{key}_q01"] = np.where(valid, q01, 0).astype(np.float32)
+        stats[f"{key}_q99"] = np.where(valid, q99, 0).astype(np.float32)
+    return stats
+
+# ----------------------------------------------------------------------------- VAE
+
+
+def pretrain_vae(model: TactileWAM, episodes: list, steps: int, path: str, seed: int):
+    """Train the VAE stand-in on RGB clips and tactile mosaics alike, cache it, then freeze."""
+    vae, cfg = model.vae, model.cfg
+    if os.path.exists(path):
+        vae.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+        log0(f"loaded the pretrained VAE from {path}")
+        return vae.freeze()
+    rng = np.random.default_rng(seed)
+    opt = torch.optim.Adam(vae.parameters(), lr=2e-3)
+    clip, bar = cfg.frames, tqdm(range(steps), desc="pretrain VAE",
+                                 disable=dist.is_initialized() and dist.get_rank() > 0)
+    for step in bar:
+        frames = []
+        for _ in range(8):
+            ep = episodes[rng.integers(len(episodes))]
+            key = ("rgb", "tactile")[rng.integers(2)]
+            t = rng.integers(max(1, len(ep[key]) - clip + 1))
+            idx = np.minimum(t + np.arange(clip), len(ep[key]) - 1)
+            x = torch.from_numpy(np.moveaxis(ep[key][idx], -1, -3))
+            frames.append(to_unit(x, cfg.image_size if key == "rgb" else cfg.tactile_size))
+        loss = vae.loss(vae_input(torch.stack(frames).to(model.device)))
+        for group in opt.param_groups:
+            group["lr"] = 2e-3 * 0.5 * (1 + math.cos(math.pi * step / steps))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        bar.set_postfix(rec=f"{loss.item():.4f}")
+    if not dist.is_initialized() or dist.get_rank() == 0:
+        save_atomic(vae.state_dict(), path)
+    return vae.freeze()
+
+# ----------------------------------------------------------------------------- optimisation
+
+
+def param_groups(model: torch.nn.Module, weight_decay: float) -> list:
+    """Weight decay on weight matrices only; none on biases, norms, modulation, embeddings."""
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        is_matrix = p.ndim >= 2 and "modulation" not in name
+        (decay if is_matrix else no_decay).append(p)
+    return [{"params": decay, "weight_decay": weight_decay},
+            {"params": no_decay, "weight_decay": 0.0}]
+
+
+def lr_lambda(total: int, warmup_frac: float = 0.05):
+    """5 % linear warm-up, then cosine decay to zero (App. B)."""
+    warm = max(1, int(warmup_frac * total))
+
+    def f(step):
+        if step < warm:
+            return (step + 1) / warm
+        return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm))))
+    return f
+
+
+@torch.no_grad()
+def ema_update(ema: dict, model: torch.nn.Module, decay: float):
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            ema[name].lerp_(p.detach().float(), 1 - decay)
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def save_atomic(obj, path: str):
+    """Write to a temporary file in the same folder, then rename: never a half-written file."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str, cfg: Config | None = None) -> dict:
+    """Load a checkpoint, with a clear error for a truncated file or a mismatched config."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise
+    except Exception as err:
+        raise ValueError(f"checkpoint {path} is truncated or corrupt ({type(err).__name__}: "
+                         f"{err}); delete it or train again") from err
+    if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
+        raise ValueError(f"checkpoint {path} has no model/config entries: not a Tactile-WAM run")
+    if cfg is not None:
+        diff = {k: (v, cfg.to_dict().get(k)) for k, v in ckpt["config"].items()
+                if cfg.to_dict().get(k) != v and k != "grad_checkpoint"}
+        if diff:
+            lines = ", ".join(f"{k}: checkpoint {a!r} vs requested {b!r}" for k, (a, b) in
+                              diff.items())
+            raise ValueError(f"checkpoint {path} does not match the config ({lines})")
+    return ckpt
+
+
+def model_from_checkpoint(ckpt: dict, weights: str = "ema") -> TactileWAM:
+    """Rebuild the model of a checkpoint; weights 'ema' or 'raw'."""
+    cfg_dict = dict(ckpt["config"])
+    for key in ("image_size", "tactile_size"):
+        cfg_dict[key] = tuple(cfg_dict[key])
+    model = TactileWAM(Config(**cfg_dict))
+    model.load_state_dict(ckpt["model"])
+    if weights == "ema":
+        model.load_state_dict(ckpt["ema"], strict=False)
+    model.vae.freeze()
+    return model.eval()
+
+
+def plot_losses(history: list, path: str, keys=("loss", "video", "tactile", "action")):
+    """A log-scale loss curve as a PNG, drawn with OpenCV (no plotting dependency)."""
+    import cv2
+
+    w, h, pad = 640, 360, 40
+    img = np.full((h, w, 3), 255, np.uint8)
+    colours = [(40, 40, 40), (200, 90, 30), (40, 150, 40), (30, 30, 200)]
+    steps = np.array([r["step"] for r in history], dtype=float)
+    series = {k: np.log10(np.maximum([r.get(k, np.nan) for r in history], 1e-8)) for k in keys
+              if any(k in r for r in history)}
+    lo = min(np.nanmin(v) for v in series.values())
+    hi = max(np.nanmax(v) for v in series.values())
+    for i, (key, vals) in enumerate(series.items()):
+        x = pad + (steps - steps.min()) / max(1, np.ptp(steps)) * (w - 2 * pad)
+        y = h - pad - (vals - lo) / max(1e-6, hi - lo) * (h - 2 * pad)
+        pts = np.stack([x, y], 1)[np.isfinite(y)].astype(np.int32)
+        cv2.polylines(img, [pts], False, colours[i % 4], 1, cv2.LINE_AA)
+        cv2.putText(img, key, (w - 120, 20 + 16 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    colours[i % 4], 1, cv2.LINE_AA)
+    cv2.putText(img, f"log10 loss {lo:.2f}..{hi:.2f} | step {int(steps.max())}", (pad, 20),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.rectangle(img, (pad, pad), (w - pad, h - pad), (180, 180, 180), 1)
+    cv2.imwrite(path, img)
+
+# ----------------------------------------------------------------------------- main
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--tiny", action="store_const", const="tiny", dest="preset")
+    size.add_argument("--full", action="store_const", const="full", dest="preset")
+    p.add_argument("--tasks", default="peg", help="comma-separated, e.g. peg,lift")
+    p.add_argument("--variant", default="full")
+    p.add_argument("--steps", type=int)
+    p.add_argument("--episodes", type=int, help="demos per task")
+    p.add_argument("--batch-size", type=int, help="global batch")
+    p.add_argument("--lr", type=float)
+    p.add_argument("--vae-steps", type=int)
+    p.add_argument("--seed", type=int, default=SEED)
+    p.add_argument("--name", help="run name (default: <tasks>-<variant>-<preset>)")
+    p.add_argument("--resume", action="store_true", help="continue runs/<name>/ckpt.pt")
+    p.add_argument("--stop-after", type=int, help="stop (as if killed) after this many steps")
+    p.add_argument("--ckpt-every", type=int, default=500)
+    p.add_argument("--bf16", action="store_true", help="bf16 autocast (default on CUDA)")
+    p.add_argument("--fsdp", action="store_true", help="FSDP2 fully_shard instead of DDP")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    args = p.parse_args(argv)
+    args.preset = args.preset or "tiny"
+    for key, value in TRAIN_DEFAULTS[args.preset].items():
+        if getattr(args, key, None) is None:
+            setattr(args, key, value)
+    args.name = args.name or f"{args.tasks.replace(',', '+')}-{args.variant}-{args.preset}"
+    return args
+
+
+def setup_distributed(device: str):
+    if "RANK" not in os.environ:
+        return 0, 1, torch.device(device)
+    backend = "nccl" if device == "cuda" else "gloo"
+    dist.init_process_group(backend)
+    rank, world = dist.get_rank(), dist.get_world_size()
+    if device == "cuda":
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", 0)))
+        return rank, world, torch.device("cuda", torch.cuda.current_device())
+    return rank, world, torch.device("cpu")
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    rank, world, device = setup_distributed(args.device)
+    if args.batch_size % world:
+        raise ValueError(f"--batch-size {args.batch_size} must divide by the {world} processes")
+    torch.manual_seed(args.seed)
+    on_cuda = device.type == "cuda"
+    if on_cuda:
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
+    cfg = Config.preset(args.preset, variant=args.variant, grad_checkpoint=on_cuda)
+    run_dir = os.path.join(RUN_DIR, args.name)
+    os.makedirs(run_dir, exist_ok=True)
+    ckpt_path = os.path.join(run_dir, "ckpt.pt")
+
+    # 1. Demonstrations (rank 0 collects, the others wait for the cache).
+    tasks = args.tasks.split(",")
+    size = cfg.image_size
+    if rank == 0:
+        episodes = [ep for t in tasks for ep in demos(t, args.episodes, args.seed, size)]
+    if world > 1:
+        dist.barrier()
+    if rank > 0:
+        episodes = [ep for t in tasks for ep in demos(t, args.episodes, args.seed, size)]
+    log0(f"{len(episodes)} demos of {tasks}, {sum(len(e['action']) for e in episodes)} steps, "
+         f"expert success {np.mean([bool(e['success']) for e in episodes]):.0%}")
+
+    # 2. The VAE stand-in, pretrained once per data set and preset, then frozen.
+    model = TactileWAM(cfg).to(device)
+    tag = hashlib.sha1(json.dumps([tasks, args.episodes, args.seed, args.vae_steps,
+                                   cfg.latent_channels, cfg.spatial_factor, cfg.vae_width,
+                                   list(size)]).encode()).hexdigest()[:10]
+    vae_path = os.path.join(DATA_DIR, f"vae-{args.preset}-{tag}.pt")
+    if rank == 0:
+        pretrain_vae(model, episodes, args.vae_steps, vae_path, args.seed)
+    if world > 1:
+        dist.barrier()
+    pretrain_vae(model, episodes, args.vae_steps, vae_path, args.seed)
+
+    # 3. Normalisation (App. B) and the training windows with their latents.
+    stats = fit_normalization(episodes)
+    model.set_normalization(stats)
+    data = Windows(episodes, cfg, stats, cfg.text_len)
+    data.encode_all(model)
+
+    # 4. Optimiser, schedule, EMA, and the distributed wrapper.
+    torch.manual_seed(args.seed)
+    opt = torch.optim.AdamW(param_groups(model, 1e-5), lr=args.lr, betas=(0.95, 0.999),
+                            eps=1e-8)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(args.steps))
+    ema = {n: p.detach().float().clone() for n, p in model.named_parameters() if p.requires_grad}
+    gen = torch.Generator().manual_seed(args.seed)  # batches and noise, saved for --resume
+    step, history = 0, []
+    if args.resume and os.path.exists(ckpt_path):
+        ckpt = load_checkpoint(ckpt_path, cfg)
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        sched.load_state_dict(ckpt["scheduler"])
+        ema = ckpt["ema"]
+        gen.set_state(ckpt["generator"])
+        step, history = ckpt["step"], ckpt["history"]
+        log0(f"resumed {ckpt_path} at step {step}")
+    train_model = model
+    if world > 1 and args.fsdp:
+        from torch.distributed.fsdp import fully_shard
+
+        for block in model.blocks:  # ZeRO-2-like: keep parameters gathered after forward
+            fully_shard(block, reshard_after_forward=False)
+        fully_shard(model, reshard_after_forward=False)
+    elif world > 1:
+        train_model = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if on_cuda else None)
+
+    def save(final=False):
+        if rank:
+            return
+        ckpt = {"model": model.state_dict(), "ema": ema, "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(), "step": step, "config": cfg.to_dict(),
+                "normalization": stats, "generator": gen.get_state(), "history": history,
+                "tasks": tasks, "train_seeds": [int(e["seed"]) for e in episodes],
+                "args": vars(args), "final": final}
+        save_atomic(ckpt, ckpt_path)
+        with open(os.path.join(run_dir, "config.json"), "w") as f:
+            json.dump({"config": cfg.to_dict(), "args": vars(args)}, f, indent=2)
+        if history:
+            plot_losses(history, os.path.join(run_dir, "loss.png"))
+
+    # 5. The training loop: one flat loop, a fixed log line.
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16 or on_cuda)
+    model.train()
+    local = args.batch_size // world
+    bar = tqdm(total=args.steps, initial=step, desc=f"train {args.name}", disable=rank > 0)
+    log_file = open(os.path.join(run_dir, "log.jsonl"), "a")
+    t_last = time.time()
+    stop_at = min(args.steps, step + args.stop_after) if args.stop_after else args.steps
+    while step < stop_at:
+        indices = torch.randint(len(data), (args.batch_size,), generator=gen).tolist()
+        noise = model.draw_noise(args.batch_size, gen)
+        mine = slice(rank * local, (rank + 1) * local)  # every rank draws all, keeps its slice
+        batch = data.batch(indices[mine])
+        with autocast:
+            loss, logs = train_model(batch, noise={k: v[mine] for k, v in noise.items()})
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        ema_update(ema, model, args.ema)
+        step += 1
+        bar.update(1)
+        if step % 10 == 0 or step == stop_at:
+            dt = (time.time() - t_last) / (10 if step % 10 == 0 else 1)
+            t_last = time.time()
+            row = {"step": step, **{k: round(v, 6) for k, v in logs.items() if "/" not in k},
+                   "grad_norm": round(float(grad_norm), 4), "lr": sched.get_last_lr()[0],
+                   "ms_per_step": round(1000 * dt, 1)}
+            history.append(row)
+            log_file.write(json.dumps(row) + "\n")
+            log_file.flush()
+            bar.set_postfix_str(f"loss {logs['loss']:.4f} | video {logs['video']:.4f} | "
+                                f"touch {logs['tactile']:.4f} | action {logs['action']:.4f} | "
+                                f"{1000 * dt:.0f} ms/it")
+        if step % args.ckpt_every == 0:
+            save()
+    bar.close()
+    save(final=step >= args.steps)
+    log0(f"wrote {ckpt_path} at step {step}")
+    if world > 1:
+        dist.destroy_process_group()
+    return history
+
+
+if __name__ == "__main__":
+    main()
