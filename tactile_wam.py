@@ -312,6 +312,8 @@ class CausalVAE(nn.Module):
     def freeze(self) -> "CausalVAE":
         """Eval mode and no gradient into the weights; gradients still reach the inputs."""
         self.eval().requires_grad_(False)
+        for p in self.parameters():
+            p.grad = None  # stale pretraining gradients must not reach a global grad norm
         return self
 
     def train(self, mode: bool = True):
@@ -788,7 +790,10 @@ class TactileWAM(nn.Module):
         per_block = weighted.sum((0, 2)) / valid.sum((0, 2)).clamp(min=1)
         for i, v in enumerate(per_block.tolist()):
             logs[f"{name}/block{i + 1}"] = v
-        loss = weighted.sum() / valid.sum().clamp(min=1)
+        # Each sample averages over its own valid elements, then samples are averaged: the mean
+        # over equal data-parallel shards is then exactly the mean over the whole batch.
+        per_sample = weighted.sum((1, 2)) / valid.sum((1, 2)).clamp(min=1)
+        loss = per_sample.mean()
         logs[name] = loss.item()
         return loss
 

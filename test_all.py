@@ -1,10 +1,14 @@
 """Tests: exact properties of the paper's formulas, masks and invariances, on the CPU in seconds."""
 
+import json
+import os
+
 import numpy as np
 import pytest
 import torch
 
 import attention as attn
+import envs
 import proxy
 from tactile_wam import (PRESETS, VARIANTS, CausalVAE, Config, FlowSchedule, TactileWAM,
                          check_batch, count_parameters, euler_step, example_batch, interpolate,
@@ -469,3 +473,232 @@ def test_tiny_model_overfits_one_batch():
 
 def test_presets_table_is_documented():
     assert set(PRESETS) == {"tiny", "full"}
+
+# ----------------------------------------------------------------------------- envs
+
+
+def _rest_image(h=32, w=32):
+    return envs.gel_image(np.zeros((envs.TAXELS, envs.TAXELS)), np.zeros(2), h, w)
+
+
+def _cap(depth_m, radius_m=0.012):
+    """Depth map of a sphere pressed depth_m into the pad centre (taxel grid)."""
+    c = (np.arange(envs.TAXELS) + 0.5) / envs.TAXELS * 2 * envs.PAD_HALF_M - envs.PAD_HALF_M
+    r2 = c[None, :] ** 2 + c[:, None] ** 2
+    return np.clip(depth_m - (radius_m - np.sqrt(np.clip(radius_m ** 2 - r2, 0, None))), 0, None)
+
+
+def test_background_without_contact():
+    rest = _rest_image()
+    marker = np.abs(rest.astype(int) - (envs.GEL_RGB * 255).round()).sum(-1) > 30
+    assert 0.02 < marker.mean() < 0.3  # a marker grid on an otherwise uniform gel
+    assert np.all(np.abs(rest[~marker].astype(int) - (envs.GEL_RGB * 255).round()) <= 12)
+    env = envs.make("peg")
+    env.reset(seed=0)
+    for _ in range(6):  # let go of the peg and rise away from everything
+        obs, *_ , info = env.step(np.array([0, 0, 1, 0, 0, 0, -1], dtype=np.float32))
+    assert np.all(info["normal_force"] == 0) and np.all(info["depth"] == 0)
+    np.testing.assert_array_equal(obs["tactile"], np.concatenate([rest, rest], axis=1))
+
+
+def test_deeper_press_larger_deeper_imprint():
+    rest = _rest_image(64, 64).astype(int)
+    dev = [np.abs(envs.gel_image(_cap(d), np.zeros(2), 64, 64).astype(int) - rest).sum(-1)
+           for d in (0.0005, 0.0015)]
+    assert (dev[1] > 20).sum() > (dev[0] > 20).sum() > 0  # larger
+    assert dev[1].mean() > dev[0].mean()  # deeper
+    # In the simulator: a harder grip on the peg presses deeper into the pads.
+    env = envs.make("peg")
+    depth = []
+    for grip in (0.7, 1.0):
+        obs, _ = env.reset(seed=1)
+        for _ in range(3):
+            obs, *_, info = env.step(np.array([0, 0, 0, 0, 0, 0, grip], dtype=np.float32))
+        depth.append(info["depth"].mean())
+    assert depth[1] > depth[0] > 0
+
+
+def _slide(env, dx):
+    """Move the grasped peg dx metres along the pads (hand x) and re-read the sensors."""
+    env.reset(seed=3)
+    before = env.render_tactile()
+    env.data.joint("plug").qpos[0] += dx
+    env._physics(0)
+    env._contact_info()
+    return before, env.render_tactile(), env._shear.copy()
+
+
+def test_slide_moves_markers_and_flips_phi():
+    torch = pytest.importorskip("torch")
+    from proxy import phi
+
+    env = envs.make("peg", tactile_size=(64, 128))
+    signs = []
+    for dx in (0.001, -0.001):
+        before, after, shear = _slide(env, dx)
+        assert np.all(np.sign(shear[:, 0]) == np.sign(dx))  # gel dragged along with the peg
+        assert np.abs(after.astype(int) - before.astype(int)).max() > 50  # markers moved
+        to_t = lambda x: torch.from_numpy(x).permute(2, 0, 1).float() / 255.0
+        f = phi(to_t(before), to_t(after)).numpy()
+        signs.append(np.sign(f[[0, 3]]))  # u_x of both pads
+    assert np.all(signs[0] == -signs[1]) and np.all(signs[0] != 0)
+
+
+def test_same_seed_bit_identical():
+    def rollout(env):
+        obs, _ = env.reset(seed=7)
+        rng = np.random.default_rng(0)
+        frames = [obs]
+        for _ in range(5):
+            frames.append(env.step(rng.uniform(-1, 1, 7))[0])
+        return frames
+
+    a, b = rollout(envs.make("peg")), rollout(envs.make("peg", dim=True))
+    c = rollout(envs.make("peg", dim=True))
+    for fb, fc in zip(b, c):
+        for k in fb:
+            np.testing.assert_array_equal(fb[k], fc[k])
+    assert not np.array_equal(a[0]["rgb"], b[0]["rgb"])  # dim changes the picture
+
+
+def test_bad_actions_raise():
+    env = envs.make("peg")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(5))
+    with pytest.raises(ValueError, match="non-finite"):
+        env.step(np.array([0, np.nan, 0, 0, 0, 0, 0]))
+    env.step(np.full(7, 5.0))  # out of range is clipped, not an error
+    assert env.action_mask.shape == (8,) and env.state_mask.shape == (8,)
+    assert env.action_dim == 7 and env.max_steps > 0 and env.control_hz == envs.CONTROL_HZ
+
+
+def test_unknown_task_lists_valid_names():
+    with pytest.raises(ValueError) as err:
+        envs.make("nope")
+    for name in envs.TASKS:
+        assert name in str(err.value)
+
+
+@pytest.mark.parametrize("name", sorted(envs.TASKS))
+def test_random_episodes(name):
+    env = envs.make(name)
+    rng = np.random.default_rng(0)
+    for seed in range(2):
+        obs, info = env.reset(seed=seed)
+        assert obs["rgb"].shape == (32, 64, 3) and obs["tactile"].shape == (32, 64, 3)
+        assert obs["state"].shape == (8,) and obs["state"].dtype == np.float32
+        assert isinstance(env.instruction, str) and env.instruction
+        for _ in range(env.max_steps):
+            obs, _, term, trunc, info = env.step(rng.uniform(-1, 1, 7))
+            assert np.all(np.isfinite(obs["state"])) and np.all(np.isfinite(env.data.qpos))
+            assert info["normal_force"].max() < 200
+            if term or trunc:
+                break
+        assert sum(w.number for w in env.data.warning) == 0
+
+
+def test_peg_expert_succeeds():
+    env = envs.make("peg")
+    for seed in range(2):
+        obs, info = env.reset(seed=seed)
+        policy = envs.expert_policy(env)
+        for _ in range(env.max_steps):
+            obs, _, term, trunc, info = env.step(policy(obs))
+            if term or trunc:
+                break
+        assert info["success"]
+
+
+def test_collect_writes_documented_keys(tmp_path):
+    paths = envs.collect("peg", 2, 0, str(tmp_path))
+    again = envs.collect("peg", 1, 0, str(tmp_path / "again"))
+    z = np.load(paths[0])
+    t = len(z["action"])
+    assert z["rgb"].shape == (t + 1, 32, 64, 3) and z["tactile"].shape == (t + 1, 32, 64, 3)
+    assert z["state"].shape == (t + 1, 8) and z["action"].shape == (t, 8)
+    assert z["normal_force"].shape == (t + 1, 2) and z["slip"].shape == (t + 1, 2)
+    assert not z["action"][:, ~z["action_mask"]].any()
+    assert str(z["instruction"]) == envs.TASKS["peg"].instruction
+    np.testing.assert_array_equal(z["rgb"], np.load(again[0])["rgb"])  # reproducible
+
+
+# ----------------------------------------------------------------------------- train and eval
+
+TRAIN_SMALL = ["--tiny", "--episodes", "3", "--vae-steps", "3", "--batch-size", "4",
+               "--log-every", "1", "--ckpt-every", "1000"]
+
+
+@pytest.fixture
+def workdir(tmp_path, monkeypatch):
+    """Each test trains under its own runs/ and data/ folders."""
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+def _params(path):
+    import train
+
+    return train.load_checkpoint(path)["model"]
+
+
+def test_end_to_end_smoke(workdir):
+    import eval as evaluate
+    import train
+
+    history = train.main(TRAIN_SMALL + ["--steps", "4", "--name", "smoke"])
+    assert len(history) == 4 and all(np.isfinite(r["loss"]) for r in history)
+    run = workdir / "runs" / "smoke"
+    for name in ("ckpt.pt", "config.json", "log.jsonl", "loss.png"):
+        assert (run / name).exists(), name
+    assert evaluate.main(["--task", "peg", "--trials", "1", "--steps", "1"]) == 0
+    result = json.loads((run / "eval-peg-ema.json").read_text())
+    assert result["trials"] == 1 and (run / "rollout-peg-ema.mp4").stat().st_size > 0
+
+
+def test_resume_gives_the_same_losses(workdir):
+    import train
+
+    full = train.main(TRAIN_SMALL + ["--steps", "6", "--name", "a"])
+    train.main(TRAIN_SMALL + ["--steps", "6", "--name", "b", "--stop-after", "3"])
+    resumed = train.main(TRAIN_SMALL + ["--steps", "6", "--name", "b", "--resume"])
+    assert [r["loss"] for r in resumed] == [r["loss"] for r in full]
+    a, b = _params("runs/a/ckpt.pt"), _params("runs/b/ckpt.pt")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_checkpoint_errors_are_clear(workdir):
+    import train
+
+    train.main(TRAIN_SMALL + ["--steps", "1", "--name", "c"])
+    with pytest.raises(ValueError, match="does not match the config.*variant"):
+        train.load_checkpoint("runs/c/ckpt.pt", Config.preset("tiny", variant="rgb"))
+    data = (workdir / "runs" / "c" / "ckpt.pt").read_bytes()
+    (workdir / "cut.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="truncated or corrupt"):
+        train.load_checkpoint("cut.pt")
+
+
+def test_eval_without_checkpoint_says_what_to_run(workdir, capsys):
+    import eval as evaluate
+
+    assert evaluate.main(["--task", "peg"]) == 1
+    assert "python train.py --tiny --tasks peg" in capsys.readouterr().err
+
+
+def test_two_processes_match_one(workdir):
+    import subprocess
+    import sys
+
+    import train
+
+    args = TRAIN_SMALL + ["--steps", "3", "--lr", "1e-4"]
+    train.main(args + ["--name", "one"])
+    root = os.path.dirname(os.path.abspath(__file__))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2",
+           "--master_port=29533", os.path.join(root, "train.py"), *args, "--name", "two"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": root}
+    subprocess.run(cmd, check=True, env=env, timeout=300, capture_output=True)
+    one, two = _params("runs/one/ckpt.pt"), _params("runs/two/ckpt.pt")
+    for k in one:
+        torch.testing.assert_close(one[k], two[k], atol=2e-6, rtol=1e-4, msg=k)

@@ -230,6 +230,34 @@ def load_checkpoint(path: str, cfg: Config | None = None) -> dict:
     return ckpt
 
 
+def full_training_state(model, opt, ema: dict, fsdp: bool) -> tuple:
+    """Unsharded model, optimiser and EMA state; under FSDP a collective on every rank."""
+    if not fsdp:
+        return model.state_dict(), opt.state_dict(), ema
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_state_dict
+
+    options = StateDictOptions(full_state_dict=True, cpu_offload=True)
+    model_sd, opt_sd = get_state_dict(model, opt, options=options)
+    return model_sd, opt_sd, {k: v.full_tensor() for k, v in ema.items()}
+
+
+def load_training_state(model, opt, ema: dict, ckpt: dict, fsdp: bool):
+    """The inverse of full_training_state: every rank loads the full state and keeps its shard."""
+    if not fsdp:
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        for k in ema:
+            ema[k].copy_(ckpt["ema"][k])
+        return
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, set_state_dict
+    from torch.distributed.tensor import distribute_tensor
+
+    set_state_dict(model, opt, model_state_dict=ckpt["model"], optim_state_dict=ckpt["optimizer"],
+                   options=StateDictOptions(full_state_dict=True))
+    for k, v in ema.items():
+        v.copy_(distribute_tensor(ckpt["ema"][k], v.device_mesh, v.placements))
+
+
 def model_from_checkpoint(ckpt: dict, weights: str = "ema") -> TactileWAM:
     """Rebuild the model of a checkpoint; weights 'ema' or 'raw'."""
     cfg_dict = dict(ckpt["config"])
@@ -287,6 +315,7 @@ def parse_args(argv=None):
     p.add_argument("--resume", action="store_true", help="continue runs/<name>/ckpt.pt")
     p.add_argument("--stop-after", type=int, help="stop (as if killed) after this many steps")
     p.add_argument("--ckpt-every", type=int, default=500)
+    p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--bf16", action="store_true", help="bf16 autocast (default on CUDA)")
     p.add_argument("--fsdp", action="store_true", help="FSDP2 fully_shard instead of DDP")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -355,25 +384,9 @@ def main(argv=None):
     data = Windows(episodes, cfg, stats, cfg.text_len)
     data.encode_all(model)
 
-    # 4. Optimiser, schedule, EMA, and the distributed wrapper.
-    torch.manual_seed(args.seed)
-    opt = torch.optim.AdamW(param_groups(model, 1e-5), lr=args.lr, betas=(0.95, 0.999),
-                            eps=1e-8)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(args.steps))
-    ema = {n: p.detach().float().clone() for n, p in model.named_parameters() if p.requires_grad}
-    gen = torch.Generator().manual_seed(args.seed)  # batches and noise, saved for --resume
-    step, history = 0, []
-    if args.resume and os.path.exists(ckpt_path):
-        ckpt = load_checkpoint(ckpt_path, cfg)
-        model.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        sched.load_state_dict(ckpt["scheduler"])
-        ema = ckpt["ema"]
-        gen.set_state(ckpt["generator"])
-        step, history = ckpt["step"], ckpt["history"]
-        log0(f"resumed {ckpt_path} at step {step}")
-    train_model = model
-    if world > 1 and args.fsdp:
+    # 4. The distributed wrapper, then optimiser, schedule and EMA over the (sharded) weights.
+    train_model, fsdp = model, world > 1 and args.fsdp
+    if fsdp:
         from torch.distributed.fsdp import fully_shard
 
         for block in model.blocks:  # ZeRO-2-like: keep parameters gathered after forward
@@ -382,11 +395,27 @@ def main(argv=None):
     elif world > 1:
         train_model = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if on_cuda else None)
+    torch.manual_seed(args.seed)
+    opt = torch.optim.AdamW(param_groups(model, 1e-5), lr=args.lr, betas=(0.95, 0.999),
+                            eps=1e-8)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(args.steps))
+    ema = {n: p.detach().float().clone() for n, p in model.named_parameters() if p.requires_grad}
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    gen = torch.Generator().manual_seed(args.seed)  # batches and noise, saved for --resume
+    step, history = 0, []
+    if args.resume and os.path.exists(ckpt_path):
+        ckpt = load_checkpoint(ckpt_path, cfg)
+        load_training_state(model, opt, ema, ckpt, fsdp)
+        sched.load_state_dict(ckpt["scheduler"])
+        gen.set_state(ckpt["generator"])
+        step, history = ckpt["step"], ckpt["history"]
+        log0(f"resumed {ckpt_path} at step {step}")
 
     def save(final=False):
+        model_sd, opt_sd, ema_sd = full_training_state(model, opt, ema, fsdp)  # collective
         if rank:
             return
-        ckpt = {"model": model.state_dict(), "ema": ema, "optimizer": opt.state_dict(),
+        ckpt = {"model": model_sd, "ema": ema_sd, "optimizer": opt_sd,
                 "scheduler": sched.state_dict(), "step": step, "config": cfg.to_dict(),
                 "normalization": stats, "generator": gen.get_state(), "history": history,
                 "tasks": tasks, "train_seeds": [int(e["seed"]) for e in episodes],
@@ -403,7 +432,7 @@ def main(argv=None):
     local = args.batch_size // world
     bar = tqdm(total=args.steps, initial=step, desc=f"train {args.name}", disable=rank > 0)
     log_file = open(os.path.join(run_dir, "log.jsonl"), "a")
-    t_last = time.time()
+    t_last, logged = time.time(), step
     stop_at = min(args.steps, step + args.stop_after) if args.stop_after else args.steps
     while step < stop_at:
         indices = torch.randint(len(data), (args.batch_size,), generator=gen).tolist()
@@ -414,15 +443,15 @@ def main(argv=None):
             loss, logs = train_model(batch, noise={k: v[mine] for k, v in noise.items()})
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        grad_norm = torch.nn.utils.clip_grad_norm_(trainable, 1.0)
         opt.step()
         sched.step()
         ema_update(ema, model, args.ema)
         step += 1
         bar.update(1)
-        if step % 10 == 0 or step == stop_at:
-            dt = (time.time() - t_last) / (10 if step % 10 == 0 else 1)
-            t_last = time.time()
+        if step % args.log_every == 0 or step == stop_at:
+            dt, t_last = (time.time() - t_last) / (step - logged), time.time()
+            logged = step
             row = {"step": step, **{k: round(v, 6) for k, v in logs.items() if "/" not in k},
                    "grad_norm": round(float(grad_norm), 4), "lr": sched.get_last_lr()[0],
                    "ms_per_step": round(1000 * dt, 1)}

@@ -1,0 +1,877 @@
+"""Simulated visuo-tactile manipulation tasks (paper Sec. 5): MuJoCo scenes with a floating
+parallel-jaw gripper, two GelSight-like pads, two RGB cameras, scripted experts and demos.
+
+Conventions (all tasks)
+  action  (7,) float in [-1, 1], out-of-range values clipped: [dx, dy, dz, droll, dpitch, dyaw,
+          grip]. xyz are scaled to MAX_STEP_M per control step, angles to MAX_TURN_RAD; roll has
+          no joint and is never used. grip is the absolute finger target: -1 fully open (pads
+          OPEN_MAX_M from the centre), +1 closed (target CLOSED_M, past the centre); on an
+          object the squeeze per pad is FINGER_KP * (object half-width - target).
+          env.action_mask (8,) bool marks the dims a task uses; slot 8 pads the model's D_a = 8.
+  obs     rgb (H, W, 3) uint8, [front | wrist] views; tactile (Ht, Wt, 3) uint8, [left | right]
+          pads; state (8,) float32 [x, y, z, roll, pitch, yaw, opening, 0] (m, rad, m) with
+          env.state_mask (8,) bool. Defaults rgb 32x64, tactile 32x64; 160x320 is the paper's.
+  info    normal_force (2,) N, slip (2,) m/s, shear (2, 2) m (u right, v down on each pad),
+          depth (2, TAXELS, TAXELS) m, success bool.
+  timing  every task: CONTROL_HZ = 10 control steps (= video and tactile frames) per second,
+          SUBSTEPS physics steps of TIMESTEP_S each; env.max_steps bounds an episode.
+  API     make(name, **options) -> env; env.reset(seed=None, options=None) -> (obs, info)
+          (options is accepted for Gymnasium compatibility and unused);
+          env.step(action) -> (obs, reward, terminated, truncated, info), reward = success,
+          terminated on success. The same seed replays the same episode bit for bit.
+
+Tasks (TASKS; what only touch reveals -> what the tactile-blind expert assumes instead)
+  peg     grasped square peg, 1.5 mm clearance; in-hand offset and tilt -> centred, aligned.
+  usb     flat plug, 0.8 mm clearance, socket turned up to 0.5 rad; in-hand offset and tilt.
+  power   polarised two-prong plug; the socket turned up to 90 deg, either way round (the
+          polarity is too fine for the camera, felt on contact) -> nominal polarity.
+  lift    fragile box of unknown mass and friction: slips if gripped too weakly, crushed above
+          3.5 N per pad -> the grip of the nominal (light, grippy) object.
+  sort    look-alike boxes of three stiffnesses, one bin each -> the medium one.
+  search  dim light and camera noise; the box lies anywhere in a 10 cm region -> its centre.
+"""
+import functools
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede the mujoco import
+
+import cv2
+import mujoco
+import numpy as np
+
+ACTION_DIM = 7  # what a policy outputs
+MODEL_ACTION_DIM = 8  # the model's D_a; actions are zero-padded to it
+STATE_DIM = 8
+MAX_STEP_M = 0.01  # xyz displacement of the target per control step at |a| = 1
+MAX_TURN_RAD = 0.1  # pitch / yaw rotation of the target per control step at |a| = 1
+LEASH_M, LEASH_RAD = 0.02, 0.2  # targets stay this close to the joints, so forces stay bounded
+TIMESTEP_S = 0.004
+CONTROL_HZ = 10
+SUBSTEPS = round(1.0 / (CONTROL_HZ * TIMESTEP_S))
+SETTLE_STEPS = 50  # physics steps after a reset so a grasped object comes to rest
+
+PAD_HALF_M = 0.015  # pads are 3 x 3 cm
+PAD_THICK_M = 0.003  # half-thickness of the pad box
+OPEN_MAX_M = 0.045  # distance of each pad from the centre line at grip = -1
+CLOSED_M = -0.01  # target at grip = +1: past the centre, so even thin objects are squeezed
+FINGER_SPEED_MPS = 0.12  # finger targets move at most this fast (no impacts on closing)
+FINGER_RATE_M = FINGER_SPEED_MPS * TIMESTEP_S
+FINGER_KP = 300.0  # N/m: the grip force per metre of finger overlap
+TAXELS = 20  # taxel grid per pad (TAXELS x TAXELS)
+DEPTH_REF_M = 0.002  # depth that maps to the full imprint height in the image
+SHEAR_MAX_M = 0.002  # markers saturate here: beyond it the gel slips instead of stretching
+CONTACT_N = 0.05  # a pad is in contact above this normal force
+OBJ_ARMATURE = 5e-5  # kg m^2 on a picked object's free joint: keeps light boxes stable
+WORKSPACE_M = np.array([[-0.2, -0.2, 0.012], [0.2, 0.2, 0.3]])  # TCP target limits
+
+# State layout: the same for every task; roll (slot 3) and slot 7 are padding.
+STATE_MASK = np.array([1, 1, 1, 0, 1, 1, 1, 0], dtype=bool)
+GRIPPER_JOINTS = ("x", "y", "z", "pitch", "yaw")
+
+
+# ----------------------------------------------------------------------------- scene XML
+def _header_xml(dim):
+    light = 0.12 if dim else 0.6  # dim=True darkens the scene (camera noise is added too)
+    return f"""
+<compiler angle="radian" autolimits="true"/>
+<option timestep="{TIMESTEP_S}" integrator="implicitfast" cone="elliptic" impratio="10"/>
+<visual>
+  <quality shadowsize="0" offsamples="0"/>
+  <headlight ambient="{light / 3:.3f} {light / 3:.3f} {light / 3:.3f}"
+             diffuse="{light:.3f} {light:.3f} {light:.3f}" specular="0 0 0"/>
+  <global offwidth="640" offheight="480"/>
+</visual>
+<default>
+  <geom friction="0.8 0.01 0.001" solref="0.01 1"/>
+  <default class="pad">
+    <!-- wide solimp: penetration grows with force, so a harder press leaves a deeper imprint -->
+    <geom friction="1.2 0.02 0.001" condim="4" solimp="0.2 0.95 0.004" solref="0.01 1"
+          rgba="0.85 0.85 0.8 1"/>
+  </default>
+</default>
+<asset>
+  <mesh name="plate" builtin="plate" params="{TAXELS} {TAXELS}"
+        scale="{PAD_HALF_M} {PAD_HALF_M} 0.001"/>
+  <texture name="grid" type="2d" builtin="checker" rgb1="0.55 0.45 0.35" rgb2="0.5 0.4 0.3"
+           width="64" height="64"/>
+  <material name="table" texture="grid" texrepeat="6 6"/>
+  <texture name="sky" type="skybox" builtin="flat" rgb1="0.35 0.4 0.45" width="8" height="8"/>
+</asset>"""
+
+
+def _finger_xml(side, sign):
+    # The joint value is the pad's distance from the centre line; the sensing plate lies on the
+    # pad's inner face and senses along its geom's -z, which must point at the centre line.
+    quat = "0.70711 -0.70711 0 0" if sign > 0 else "0.70711 0.70711 0 0"
+    return f"""
+      <body name="finger_{side}" gravcomp="1">
+        <joint name="finger_{side}" type="slide" axis="0 {sign} 0" range="0 {OPEN_MAX_M}"
+               armature="0.05" damping="2"/>
+        <geom name="pad_{side}" class="pad" type="box" pos="0 {sign * PAD_THICK_M} 0"
+              size="{PAD_HALF_M} {PAD_THICK_M} {PAD_HALF_M}" mass="0.05"/>
+        <geom name="link_{side}" type="box" pos="0 {sign * (2 * PAD_THICK_M + 0.003)} 0.025"
+              size="0.016 0.003 0.04" mass="0.05" rgba="0.3 0.3 0.35 1"/>
+        <geom name="tactile_{side}" type="mesh" mesh="plate" contype="0" conaffinity="0"
+              group="3" quat="{quat}"/>
+      </body>"""
+
+
+def _gripper_xml():
+    # Nested links so every joint axis is unambiguous: world xyz slides, then yaw, then pitch.
+    # The hand frame's origin is the tool centre point (TCP) midway between the pads.
+    inertial = '<inertial pos="0 0 0" mass="0.2" diaginertia="1e-3 1e-3 1e-3"/>'
+    return f"""
+  <body name="base" gravcomp="1">
+    {inertial}
+    <joint name="x" type="slide" axis="1 0 0" range="-0.3 0.3" damping="5"/>
+    <joint name="y" type="slide" axis="0 1 0" range="-0.3 0.3" damping="5"/>
+    <joint name="z" type="slide" axis="0 0 1" range="-0.05 0.4" damping="5"/>
+    <body name="yaw_link" gravcomp="1">
+      {inertial}
+      <joint name="yaw" type="hinge" axis="0 0 1" range="-3.3 3.3" armature="0.01"/>
+      <body name="hand" gravcomp="1">
+        <joint name="pitch" type="hinge" axis="0 1 0" range="-0.6 0.6" armature="0.01"/>
+        <geom name="palm" type="box" pos="0 0 0.07" size="0.02 0.06 0.008" mass="0.3"
+              rgba="0.3 0.3 0.35 1"/>
+        <camera name="wrist" pos="0.07 0 0.08" xyaxes="0 1 0 -0.12 0 0.07" fovy="70"/>
+        {_finger_xml("left", 1)}
+        {_finger_xml("right", -1)}
+      </body>
+    </body>
+  </body>"""
+
+
+def _actuator_xml():
+    slide = 'kp="2000" kv="90" forcerange="-40 40"'
+    hinge = 'kp="20" kv="0.9" forcerange="-3 3"'
+    finger = f'kp="{FINGER_KP}" kv="10" forcerange="-20 20"'
+    return f"""
+<actuator>
+  <position name="x" joint="x" {slide}/>
+  <position name="y" joint="y" {slide}/>
+  <position name="z" joint="z" {slide}/>
+  <position name="pitch" joint="pitch" {hinge}/>
+  <position name="yaw" joint="yaw" {hinge}/>
+  <position name="finger_left" joint="finger_left" {finger}/>
+  <position name="finger_right" joint="finger_right" {finger}/>
+</actuator>"""
+
+
+def scene_xml(objects_xml, dim=False):
+    """The full MJCF: table, lights, cameras, gripper, then the task's bodies."""
+    return f"""<mujoco model="tactile_wam">{_header_xml(dim)}
+<worldbody>
+  <light name="sun" pos="0.2 -0.3 0.8" dir="-0.2 0.3 -0.8" directional="true"
+         diffuse="{0.1 if dim else 0.5} {0.1 if dim else 0.5} {0.1 if dim else 0.5}"/>
+  <geom name="table" type="box" pos="0 0 -0.02" size="0.35 0.35 0.02" material="table"/>
+  <camera name="front" pos="0 -0.3 0.22" xyaxes="1 0 0 0 0.25 0.4" fovy="45"/>
+  {_gripper_xml()}
+  {objects_xml}
+</worldbody>
+<contact><exclude body1="finger_left" body2="finger_right"/></contact>
+<sensor>
+  <tactile name="tactile_left" geom="tactile_left" mesh="plate"/>
+  <tactile name="tactile_right" geom="tactile_right" mesh="plate"/>
+</sensor>{_actuator_xml()}
+</mujoco>"""
+
+
+def box_xml(name, pos, size, rgba, **attrs):
+    extra = " ".join(f'{k}="{v}"' for k, v in attrs.items())
+    p = " ".join(f"{v:.5g}" for v in pos)
+    s = " ".join(f"{v:.5g}" for v in size)
+    return f'<geom name="{name}" type="box" pos="{p}" size="{s}" rgba="{rgba}" {extra}/>'
+
+
+def socket_xml(name, slots, depth, outer=0.04, rgba="0.2 0.35 0.8 1"):
+    """A static block of half size `outer` with rectangular through-slots down to the table.
+
+    slots: [(centre_x, half_x, half_y)], sorted by x, centred on y = 0. The block is tiled by
+    full-width boxes between the slots and two boxes beside each slot.
+    """
+    geoms, x0, z = [], -outer, depth / 2
+    for i, (cx, hx, hy) in enumerate(slots):
+        if cx - hx > x0:
+            geoms.append(box_xml(f"{name}_{i}a", ((x0 + cx - hx) / 2, 0, z),
+                                 ((cx - hx - x0) / 2, outer, z), rgba))
+        wy = (outer - hy) / 2
+        for side, sign in (("b", 1), ("c", -1)):
+            geoms.append(box_xml(f"{name}_{i}{side}", (cx, sign * (hy + wy), z), (hx, wy, z), rgba))
+        x0 = cx + hx
+    geoms.append(box_xml(f"{name}_end", ((x0 + outer) / 2, 0, z), ((outer - x0) / 2, outer, z),
+                         rgba))
+    return f'<body name="{name}">{"".join(geoms)}</body>'
+
+
+# ----------------------------------------------------------------------------- tactile image
+GEL_RGB = np.array([0.42, 0.45, 0.55], dtype=np.float32)  # background gel colour
+# Three coloured lights around the gel (direction in (u, v, out-of-pad), RGB), as in Taxim.
+GEL_LIGHTS = [
+    (np.array([0.8, 0.0, 0.6]), np.array([0.9, 0.15, 0.1])),
+    (np.array([-0.4, 0.7, 0.6]), np.array([0.1, 0.9, 0.2])),
+    (np.array([-0.4, -0.7, 0.6]), np.array([0.1, 0.2, 0.9])),
+]
+_LIGHT_DIRS = np.stack([d / np.linalg.norm(d) for d, _ in GEL_LIGHTS]).astype(np.float32)
+_LIGHT_RGB = np.stack([c for _, c in GEL_LIGHTS]).astype(np.float32)
+MARKER_GRID = 6  # markers per side of a pad
+MARKER_RGB = np.array([0.08, 0.08, 0.1], dtype=np.float32)
+
+
+@functools.lru_cache(maxsize=8)
+def _pixel_grid(height, width):
+    return np.mgrid[0:height, 0:width].astype(np.float32)
+
+
+def gel_image(depth, shear_px, height, width):
+    """GelSight-like RGB image of one pad.
+
+    depth: (n, n) penetration in metres (row 0 = top of the pad, column 0 = its -u edge);
+    shear_px: (2,) marker displacement (u, v) in pixels inside the contact. Returns (H, W, 3)
+    uint8. The smoothed height map gives normals that colour lights shade; markers are dark
+    dots displaced by the shear where the gel touches.
+    """
+    h = cv2.resize(depth.astype(np.float32) / DEPTH_REF_M, (width, height),
+                   interpolation=cv2.INTER_LINEAR)
+    sigma = 0.03 * width
+    h = cv2.GaussianBlur(h, (0, 0), sigma) if h.any() else h
+    gv, gu = np.gradient(h)
+    gu, gv = gu * (width * 0.15), gv * (width * 0.15)  # slopes in pad units, resolution-free
+    norm = np.sqrt(gu ** 2 + gv ** 2 + 1.0)
+    normal = np.stack([-gu / norm, -gv / norm, 1.0 / norm], axis=-1)  # (H, W, 3)
+    shade = normal @ _LIGHT_DIRS.T - _LIGHT_DIRS[:, 2]  # (H, W, lights), zero on a flat gel
+    img = GEL_RGB + 0.6 * shade @ _LIGHT_RGB - 0.12 * np.clip(h, 0, 2)[..., None]
+    # Markers: sample the lattice at the back-displaced pixel, weighted by the contact mask.
+    mask = np.clip(h * 4.0, 0, 1)
+    vv, uu = _pixel_grid(height, width)
+    pitch_u, pitch_v = width / MARKER_GRID, height / MARKER_GRID
+    du = ((uu - shear_px[0] * mask) % pitch_u) - pitch_u / 2
+    dv = ((vv - shear_px[1] * mask) % pitch_v) - pitch_v / 2
+    radius = max(0.7, 0.025 * width)
+    dot = np.clip(radius + 0.5 - np.sqrt(du ** 2 + dv ** 2), 0, 1)[..., None]
+    img = img * (1 - dot) + MARKER_RGB * dot
+    return (np.clip(img, 0, 1) * 255).round().astype(np.uint8)
+
+
+# ----------------------------------------------------------------------------- environment
+class TactileEnv:
+    """A Gymnasium-style env of one task (see module docstring for spaces and units)."""
+
+    def __init__(self, task, rgb_size=(32, 64), tactile_size=(32, 64), dim=False, max_steps=None):
+        for name, size in (("rgb_size", rgb_size), ("tactile_size", tactile_size)):
+            if len(size) != 2 or size[1] % 2 or min(size) < 8:
+                raise ValueError(f"{name} must be (H, W) with even W and H, W >= 8, got {size}")
+        self.task = task
+        self.dim = dim or task.always_dim
+        self.rgb_size, self.tactile_size = tuple(rgb_size), tuple(tactile_size)
+        self.model = mujoco.MjModel.from_xml_string(scene_xml(task.objects_xml(), self.dim))
+        self.data = mujoco.MjData(self.model)
+        self.instruction = task.instruction
+        self.action_dim = ACTION_DIM
+        self.action_mask = np.zeros(MODEL_ACTION_DIM, dtype=bool)
+        self.action_mask[list(task.action_dims)] = True
+        self.state_mask = STATE_MASK.copy()
+        self.max_steps = max_steps or task.max_steps
+        self.control_hz = CONTROL_HZ
+        self._renderer = None
+        self._pads = [self._pad_layout(side) for side in ("left", "right")]
+        self._qadr = {j: self.model.joint(j).qposadr[0] for j in GRIPPER_JOINTS}
+        self.rng = np.random.default_rng()
+        self.reset()
+
+    # -- layout helpers -----------------------------------------------------------------------
+    def _pad_layout(self, side):
+        """Indices that arrange the sensor's vertex readings into a (row, column) pad image."""
+        m = self.model
+        geom = m.geom(f"tactile_{side}")
+        mesh = m.mesh("plate")
+        vert = m.mesh_vert[mesh.vertadr[0]:mesh.vertadr[0] + mesh.vertnum[0]]
+        mat = np.zeros(9)
+        mujoco.mju_quat2Mat(mat, geom.quat)
+        local = geom.pos + vert @ mat.reshape(3, 3).T  # vertex positions in the finger frame
+        col = np.argsort(np.argsort(local[:, 0])) // TAXELS  # rank along hand +x = image u
+        row = np.argsort(np.argsort(-local[:, 2])) // TAXELS  # rank along hand -z = image v
+        order = np.zeros((TAXELS, TAXELS), dtype=int)
+        order[row, col] = np.arange(len(vert))
+        return {"geom": m.geom(f"pad_{side}").id, "sensor": f"tactile_{side}",
+                "body": m.body(f"finger_{side}").id, "order": order}
+
+    # -- reset / step -------------------------------------------------------------------------
+    def reset(self, seed=None, options=None):
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        self.t = 0
+        self.state = self.task.sample(self.rng)  # the episode's randomisation (privileged)
+        self.task.place(self, self.state)
+        self.target = np.array([d.qpos[self._qadr[j]] for j in GRIPPER_JOINTS])
+        self.grip = self.state.get("grip0", -1.0)
+        self._apply_ctrl()
+        d.actuator("finger_left").ctrl[0] = d.actuator("finger_right").ctrl[0] = (
+            d.joint("finger_left").qpos[0])  # fingers start where the task put them
+        mujoco.mj_forward(m, d)
+        self._physics(SETTLE_STEPS)
+        self._anchors = [None, None]
+        self.peak_force = 0.0  # largest pad force at a control step this episode
+        self._shear = np.zeros((2, 2))
+        self._prev_shear = np.zeros((2, 2))
+        self._contact_info()
+        obs = self._obs()
+        return obs, self._info()
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape not in ((ACTION_DIM,), (MODEL_ACTION_DIM,)):
+            raise ValueError(f"action must have shape ({ACTION_DIM},) or the zero-padded "
+                             f"({MODEL_ACTION_DIM},), got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action has non-finite values: action={action.tolist()}")
+        a = np.clip(action[:ACTION_DIM], -1.0, 1.0) * self.action_mask[:ACTION_DIM]
+        d = self.data
+        q = np.array([d.qpos[self._qadr[j]] for j in GRIPPER_JOINTS])
+        delta = np.concatenate([a[:3] * MAX_STEP_M, a[[4, 5]] * MAX_TURN_RAD])
+        leash = np.array([LEASH_M] * 3 + [LEASH_RAD] * 2)
+        self.target = np.clip(self.target + delta, q - leash, q + leash)
+        self.target[:3] = np.clip(self.target[:3], WORKSPACE_M[0], WORKSPACE_M[1])
+        self.target[3] = np.clip(self.target[3], -0.5, 0.5)
+        self.target[4] = np.clip(self.target[4], -3.2, 3.2)
+        if self.action_mask[6]:
+            self.grip = float(a[6])
+        self._apply_ctrl()
+        self._physics(SUBSTEPS)
+        self.t += 1
+        self._contact_info()
+        obs, info = self._obs(), self._info()
+        terminated = bool(info["success"])
+        truncated = self.t >= self.max_steps and not terminated
+        return obs, float(terminated), terminated, truncated, info
+
+    def _physics(self, n):
+        # The tactile sensors cost more than the physics: evaluate them once per control step.
+        m, d = self.model, self.data
+        m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR
+        fl, fr = d.actuator("finger_left").ctrl, d.actuator("finger_right").ctrl
+        for _ in range(n):
+            fl[0] += np.clip(self._finger_goal - fl[0], -FINGER_RATE_M, FINGER_RATE_M)
+            fr[0] = fl[0]
+            mujoco.mj_step(m, d)
+        m.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+        mujoco.mj_forward(m, self.data)
+
+    def _apply_ctrl(self):
+        d = self.data
+        for j, v in zip(GRIPPER_JOINTS, self.target):
+            d.actuator(j).ctrl[0] = v
+        self._finger_goal = grip_to_opening(self.grip)
+
+    # -- contact ground truth -----------------------------------------------------------------
+    def _contact_info(self):
+        """Normal force per pad, the body it touches, and the gel shear since contact began."""
+        m, d = self.model, self.data
+        force = np.zeros(2)
+        touched = [None, None]
+        best = np.zeros(2)
+        f6 = np.zeros(6)
+        for i in range(d.ncon):
+            c = d.contact[i]
+            for k, pad in enumerate(self._pads):
+                if pad["geom"] in (c.geom1, c.geom2):
+                    mujoco.mj_contactForce(m, d, i, f6)
+                    force[k] += f6[0]
+                    other = c.geom2 if c.geom1 == pad["geom"] else c.geom1
+                    if f6[0] > best[k]:
+                        best[k], touched[k] = f6[0], m.geom_bodyid[other]
+        self._prev_shear = self._shear.copy()
+        hand_mat = d.body("hand").xmat.reshape(3, 3)
+        for k, pad in enumerate(self._pads):
+            if force[k] < CONTACT_N or touched[k] is None:
+                self._anchors[k] = None  # markers return to rest when contact ends
+                self._shear[k] = 0.0
+                continue
+            b, centre = touched[k], d.geom(pad["geom"]).xpos
+            if self._anchors[k] is None or self._anchors[k][0] != b:
+                # Anchor one gel point to the object and one to the pad at contact onset.
+                self._anchors[k] = (b, self._to_local(b, centre),
+                                    self._to_local(pad["body"], centre))
+                self._prev_shear[k] = 0.0
+            _, p_obj, p_pad = self._anchors[k]
+            rel = self._to_world(b, p_obj) - self._to_world(pad["body"], p_pad)
+            local = hand_mat.T @ rel  # hand frame: u = +x, v = -z
+            self._shear[k] = np.clip([local[0], -local[2]], -SHEAR_MAX_M, SHEAR_MAX_M)
+        self.normal_force = force
+        self.peak_force = max(getattr(self, "peak_force", 0.0), float(force.max()))
+        self.slip = np.linalg.norm(self._shear - self._prev_shear, axis=1) * CONTROL_HZ
+
+    def _to_local(self, body, p):
+        d = self.data
+        return d.xmat[body].reshape(3, 3).T @ (p - d.xpos[body])
+
+    def _to_world(self, body, p):
+        d = self.data
+        return d.xpos[body] + d.xmat[body].reshape(3, 3) @ p
+
+    def depth_maps(self):
+        """(2, TAXELS, TAXELS) penetration depth in metres, [left, right]."""
+        n = TAXELS * TAXELS
+        return np.stack([self.data.sensor(p["sensor"]).data[:n][p["order"]] for p in self._pads])
+
+    # -- observations -------------------------------------------------------------------------
+    def _obs(self):
+        return {"rgb": self.render_rgb(), "tactile": self.render_tactile(),
+                "state": self.proprio()}
+
+    def proprio(self):
+        d = self.data
+        q = {j: d.qpos[a] for j, a in self._qadr.items()}
+        opening = d.joint("finger_left").qpos[0] + d.joint("finger_right").qpos[0]
+        return np.array([q["x"], q["y"], q["z"], 0.0, q["pitch"], q["yaw"], opening, 0.0],
+                        dtype=np.float32)
+
+    def render_rgb(self):
+        h, w = self.rgb_size
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, h, w // 2)
+        views = []
+        for cam in ("front", "wrist"):
+            self._renderer.update_scene(self.data, camera=cam)
+            views.append(self._renderer.render())
+        rgb = np.concatenate(views, axis=1)
+        if self.dim:  # sensor noise of a dark exposure
+            noise = self.rng.normal(0.0, 8.0, rgb.shape)
+            rgb = np.clip(rgb + noise, 0, 255).astype(np.uint8)
+        return rgb
+
+    def render_tactile(self):
+        h, w = self.tactile_size
+        depth = self.depth_maps()
+        px = np.array([w / 2, h]) / (2 * PAD_HALF_M)  # metres -> pixels on one pad
+        return np.concatenate([gel_image(depth[k], self._shear[k] * px, h, w // 2)
+                               for k in range(2)], axis=1)
+
+    def _info(self):
+        return {"normal_force": self.normal_force.astype(np.float32),
+                "slip": self.slip.astype(np.float32),
+                "shear": self._shear.astype(np.float32),
+                "depth": self.depth_maps().astype(np.float32),
+                "success": bool(self.task.success(self)), "t": self.t}
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # -- helpers for tasks and experts ----------------------------------------------------------
+    def set_gripper(self, xyz, yaw=0.0, pitch=0.0, opening=OPEN_MAX_M):
+        d = self.data
+        for j, v in zip(GRIPPER_JOINTS, (*xyz, pitch, yaw)):
+            d.qpos[self._qadr[j]] = v
+        d.joint("finger_left").qpos[0] = opening
+        d.joint("finger_right").qpos[0] = opening
+
+    def set_free(self, joint, pos, quat=(1, 0, 0, 0)):
+        self.data.joint(joint).qpos[:] = np.concatenate([pos, quat])
+
+    def tcp(self):
+        return self.data.body("hand").xpos.copy()
+
+    def hand_mat(self):
+        return self.data.body("hand").xmat.reshape(3, 3).copy()
+
+
+# ----------------------------------------------------------------------------- tasks
+def _quat_y(angle):
+    return np.array([np.cos(angle / 2), 0.0, np.sin(angle / 2), 0.0])
+
+
+def _quat_z(angle):
+    return np.array([np.cos(angle / 2), 0.0, 0.0, np.sin(angle / 2)])
+
+
+EXPERT_GAIN = 0.6  # fraction of the error corrected per step; 1.0 overshoots the actuator lag
+
+
+def _clip_action(a):
+    return np.clip(np.asarray(a, dtype=np.float32), -1.0, 1.0)
+
+
+def grip_to_opening(grip):
+    """Finger target (distance of each pad from the centre line, m) of a grip command."""
+    return OPEN_MAX_M * (1.0 - grip) / 2.0 + CLOSED_M * (1.0 + grip) / 2.0
+
+
+def opening_to_grip(opening):
+    return float(np.clip((OPEN_MAX_M + CLOSED_M - 2 * opening) / (OPEN_MAX_M - CLOSED_M), -1, 1))
+
+
+class Task:
+    """A task: its bodies, randomisation, success test and privileged expert."""
+    name = ""
+    instruction = ""
+    max_steps = 50
+    action_dims = (0, 1, 2, 6)  # indices into [dx, dy, dz, droll, dpitch, dyaw, grip, pad]
+    always_dim = False
+
+    def objects_xml(self):
+        raise NotImplementedError
+
+    def sample(self, rng):
+        """Draw the episode's hidden and visible parameters (a dict)."""
+        raise NotImplementedError
+
+    def place(self, env, state):
+        raise NotImplementedError
+
+    def success(self, env):
+        raise NotImplementedError
+
+    def expert(self, env, blind):
+        raise NotImplementedError
+
+
+def _wrap(angle):
+    return (angle + np.pi) % (2 * np.pi) - np.pi
+
+
+def _gate(err, tol, width):
+    """1 below tol, 0 above tol + width, linear between: smooth 'close enough'."""
+    return float(np.clip(1 - (err - tol) / width, 0, 1))
+
+
+class InsertTask(Task):
+    """Insert a grasped plug into a socket. The plug starts grasped with a random in-hand offset
+    along the pads and tilt about the pad normal: a millimetre or two on the camera, but the
+    imprint's place and angle on the pads. The socket moves and turns a little (visible)."""
+    socket_depth_m = 0.025
+    insert_depth_m = 0.012  # success: the tip this far below the socket's top
+    socket_range_m = 0.03
+    hover_m = 0.012  # the tip waits this far above the socket until it is aligned
+
+    def __init__(self, name, instruction, plug, tip_z, slots, clearance_m, offset_max_m=0.008,
+                 tilt_max_rad=0.1, yaw_max_rad=0.0, polarised=False, max_steps=40):
+        self.name, self.instruction, self.max_steps = name, instruction, max_steps
+        self.plug = plug  # [(name, pos, half size)] boxes in the plug frame (its grasped part)
+        self.tip_z = tip_z  # the plug's lowest point on its axis, in its frame
+        self.slots = [(cx, hx + clearance_m, hy + clearance_m) for cx, hx, hy in slots]
+        self.offset_max_m, self.tilt_max_rad = offset_max_m, tilt_max_rad
+        self.yaw_max_rad, self.polarised = yaw_max_rad, polarised
+        self.grasp_half_m = plug[0][2][1]  # the first box is held between the pads
+        self.action_dims = (0, 1, 2, 4, 5, 6) if yaw_max_rad or polarised else (0, 1, 2, 4, 6)
+
+    def objects_xml(self):
+        boxes = "".join(box_xml(n, p, h, "0.9 0.5 0.1 1", mass="0.02") for n, p, h in self.plug)
+        return (socket_xml("socket", self.slots, self.socket_depth_m) +
+                f'<body name="plug"><freejoint name="plug"/>{boxes}</body>')
+
+    def sample(self, rng):
+        r = self.socket_range_m
+        return {"socket": rng.uniform(-r, r, 2),
+                "socket_yaw": rng.uniform(-self.yaw_max_rad, self.yaw_max_rad),
+                "flip": int(rng.integers(2)) if self.polarised else 0,  # hidden polarity
+                "start": rng.uniform(-0.015, 0.015, 2),
+                "offset": rng.uniform(-self.offset_max_m, self.offset_max_m),
+                "tilt": rng.uniform(-self.tilt_max_rad, self.tilt_max_rad),
+                "grip0": 1.0}
+
+    def place(self, env, s):
+        env.model.body("socket").pos[:] = [*s["socket"], 0.0]
+        env.model.body("socket").quat[:] = _quat_z(s["socket_yaw"] + np.pi * s["flip"])
+        tcp = np.array([*s["start"], self.socket_depth_m + 0.035 - self.tip_z])
+        env.set_gripper(tcp, opening=self.grasp_half_m - 0.0003)
+        env.set_free("plug", tcp + [s["offset"], 0, 0], _quat_y(s["tilt"]))
+
+    def tip(self, env):
+        b = env.data.body("plug")
+        return b.xpos + b.xmat.reshape(3, 3) @ [0, 0, self.tip_z]
+
+    def success(self, env):
+        tip, socket = self.tip(env), env.data.body("socket").xpos
+        inside = np.linalg.norm(tip[:2] - socket[:2]) < 0.005
+        return bool(inside and tip[2] < self.socket_depth_m - self.insert_depth_m)
+
+    def expert(self, env, blind):
+        s = env.state
+        yaw_goal = s["socket_yaw"] + (0.0 if blind else np.pi * s["flip"])
+
+        def act(obs):
+            hand, frame = env.hand_mat(), env.data.body("yaw_link").xmat.reshape(3, 3)
+            if blind:  # nominal grasp: the plug centred on the pads and aligned with the hand
+                tip, axis = env.tcp() + hand @ [0, 0, self.tip_z], hand[:, 2]
+            else:
+                tip, axis = self.tip(env), env.data.body("plug").xmat.reshape(3, 3)[:, 2]
+            local = frame.T @ axis
+            tilt = np.arctan2(local[0], local[2])  # plug axis from vertical, about hand y
+            yaw_err = _wrap(yaw_goal - env.data.joint("yaw").qpos[0])
+            err = env.data.body("socket").xpos[:2] - tip[:2]
+            # Smooth gate: hover above the socket until aligned, then go down (no mode switch).
+            aligned = (_gate(np.linalg.norm(err), 0.0005, 0.002) * _gate(abs(tilt), 0.01, 0.03)
+                       * _gate(abs(yaw_err), 0.01, 0.03))
+            z_goal = self.socket_depth_m + self.hover_m - aligned * (self.hover_m + 0.02)
+            move = EXPERT_GAIN * np.array([err[0], err[1], z_goal - tip[2]]) / MAX_STEP_M
+            return _clip_action([*move, 0, -EXPERT_GAIN * tilt / MAX_TURN_RAD,
+                                 EXPERT_GAIN * yaw_err / MAX_TURN_RAD, 1])
+        return act
+
+
+class PickTask(Task):
+    """A box on the table grasped from above; lift, sort and search differ in what is hidden.
+    Its expert is a small state machine: approach, descend, close, lift (carry, lower,
+    release)."""
+    obj_half = (0.012, 0.015, 0.03)  # narrower than a pad, so the imprint has edges
+    lift_z_m = 0.1  # TCP height of the lift
+    place_z_m = 0.065  # TCP height when releasing over a bin
+    grip_n = 2.0  # normal force per pad of the expert's grasp
+
+    def objects_xml(self):
+        geom = box_xml("obj", (0, 0, 0), self.obj_half, "0.8 0.75 0.2 1", mass="0.1",
+                       priority="1")  # priority: the object's friction and softness rule
+        joint = f'<joint name="obj" type="free" armature="{OBJ_ARMATURE}"/>'
+        return f'<body name="obj">{joint}{geom}</body>'
+
+    def place(self, env, s):
+        env.set_gripper([*s["start"], self.lift_z_m])
+        env.set_free("obj", [*s["obj"], self.obj_half[2]])
+
+    def grip_for(self, force_n):
+        """Grip command whose position target squeezes the object with force_n per pad."""
+        return opening_to_grip(self.obj_half[1] - force_n / FINGER_KP)
+
+    def held(self, env):
+        """Lifted and still between the pads (not slid down them)."""
+        tcp, obj = env.tcp(), env.data.body("obj").xpos
+        return bool(tcp[2] > self.lift_z_m - 0.015 and abs(obj[2] - tcp[2]) < 0.01
+                    and env.normal_force.min() > CONTACT_N)
+
+    def plan(self, env, blind):
+        """(grasp xy, grip force per pad, place xy or None) the expert acts on."""
+        raise NotImplementedError
+
+    def expert(self, env, blind):
+        xy, force, place_xy = self.plan(env, blind)
+        grip = self.grip_for(force)
+        grasp_z = self.obj_half[2]
+        mem = {"phase": "approach", "k": 0}
+
+        def act(obs):
+            tcp, p = env.tcp(), mem["phase"]
+            goal, g = np.array([*xy, grasp_z + 0.05]), -1.0
+            if p == "approach" and np.linalg.norm(tcp[:2] - xy) < 0.003:
+                p = "descend"
+            if p == "descend":
+                goal[2] = grasp_z
+                if abs(tcp[2] - grasp_z) < 0.003:
+                    p = "close"
+            if p == "close":
+                goal[2], g, mem["k"] = grasp_z, grip, mem["k"] + 1
+                if mem["k"] > 4:
+                    p = "lift"
+            if p == "lift":
+                goal[2], g = self.lift_z_m, grip
+                if place_xy is not None and tcp[2] > self.lift_z_m - 0.01:
+                    p = "carry"
+            if p in ("carry", "lower", "release"):
+                goal, g = np.array([*place_xy, self.lift_z_m]), grip
+                if p == "carry" and np.linalg.norm(tcp[:2] - place_xy) < 0.004:
+                    p = "lower"
+                if p in ("lower", "release"):
+                    goal[2] = self.place_z_m
+                    if abs(tcp[2] - self.place_z_m) < 0.004:
+                        p = "release"
+                if p == "release":
+                    g = -1.0
+            mem["phase"] = p
+            move = EXPERT_GAIN * (goal - tcp) / MAX_STEP_M
+            return _clip_action([*move, 0, 0, 0, g])
+        return act
+
+
+class LiftTask(PickTask):
+    """Lift a fragile object of unknown mass and friction: too weak a grip lets it slip (the
+    markers show it), too strong crushes it (success needs every pad force <= CRUSH_N)."""
+    name = "lift"
+    instruction = "lift the object without crushing or dropping it"
+    max_steps = 40
+    crush_n = 3.5
+    mass_kg, friction = (0.05, 0.2), (0.35, 1.0)
+    nominal = (0.08, 0.8)  # the catalogue object a blind policy assumes
+
+    def sample(self, rng):
+        return {"obj": rng.uniform(-0.02, 0.02, 2), "start": rng.uniform(-0.02, 0.02, 2),
+                "mass": rng.uniform(*self.mass_kg), "mu": rng.uniform(*self.friction)}
+
+    def place(self, env, s):
+        b, (hx, hy, hz) = env.model.body("obj"), self.obj_half
+        b.mass[0] = s["mass"]
+        b.inertia[:] = s["mass"] / 3 * np.array([hy**2 + hz**2, hx**2 + hz**2, hx**2 + hy**2])
+        env.model.geom("obj").friction[0] = s["mu"]
+        super().place(env, s)
+
+    def need_n(self, mass, mu):
+        return 1.3 * mass * 9.81 / (2 * mu) + 0.2  # friction of two pads holds the weight
+
+    def plan(self, env, blind):
+        s = env.state
+        force = self.need_n(*self.nominal) if blind else self.need_n(s["mass"], s["mu"])
+        return env.data.body("obj").xpos[:2].copy(), min(force, self.crush_n - 0.4), None
+
+    def success(self, env):
+        return self.held(env) and env.peak_force <= self.crush_n
+
+
+class SortTask(PickTask):
+    """Look-alike objects of three stiffnesses: grasp, feel how far the gel sinks in, and place
+    the object in the matching bin (soft: red, at -x; medium: green, at +y; hard: blue, at +x).
+    A blind policy assumes the nominal (medium) object."""
+    name = "sort"
+    instruction = ("put the object in the red bin if it is soft, the green bin if it is medium, "
+                   "the blue bin if it is hard")
+    max_steps = 60
+    bin_m = 0.11
+    # (solref, solimp, bin centre, bin colour) per class; the object's contact params rule.
+    classes = {"soft": ("0.03 1", "0.1 0.9 0.01", (-bin_m, 0), "0.8 0.2 0.2 1"),
+               "medium": ("0.015 1", "0.5 0.95 0.004", (0, bin_m), "0.2 0.7 0.2 1"),
+               "hard": ("0.01 1", "0.95 0.99 0.001", (bin_m, 0), "0.2 0.3 0.8 1")}
+
+    def objects_xml(self):
+        bins = "".join(self._bin_xml(n, c[2], c[3]) for n, c in self.classes.items())
+        return super().objects_xml() + bins
+
+    @staticmethod
+    def _bin_xml(name, xy, rgba, half=0.04, wall=0.004, height=0.015):
+        geoms = [box_xml(f"bin_{name}_floor", (0, 0, 0.002), (half, half, 0.002), rgba)]
+        for i, (px, py, sx, sy) in enumerate(((half, 0, wall, half), (-half, 0, wall, half),
+                                              (0, half, half, wall), (0, -half, half, wall))):
+            geoms.append(box_xml(f"bin_{name}_{i}", (px, py, height), (sx, sy, height), rgba))
+        return f'<body name="bin_{name}" pos="{xy[0]} {xy[1]} 0">{"".join(geoms)}</body>'
+
+    def sample(self, rng):
+        return {"obj": rng.uniform(-0.01, 0.01, 2), "start": rng.uniform(-0.02, 0.02, 2),
+                "kind": list(self.classes)[int(rng.integers(len(self.classes)))]}
+
+    def place(self, env, s):
+        solref, solimp = self.classes[s["kind"]][:2]
+        g = env.model.geom("obj")
+        g.solref[:] = [float(v) for v in solref.split()]
+        g.solimp[:3] = [float(v) for v in solimp.split()]
+        super().place(env, s)
+
+    def plan(self, env, blind):
+        kind = "medium" if blind else env.state["kind"]
+        place = np.array(self.classes[kind][2], dtype=float)
+        return env.data.body("obj").xpos[:2].copy(), self.grip_n, place
+
+    def success(self, env):
+        obj = env.data.body("obj").xpos
+        goal = np.array(self.classes[env.state["kind"]][2])
+        return bool(np.all(np.abs(obj[:2] - goal) < 0.035) and obj[2] < 0.04
+                    and env.normal_force.max() < CONTACT_N)
+
+
+class SearchTask(PickTask):
+    """Find and lift an object somewhere in a marked region, in dim light with a noisy camera:
+    its place is known only roughly (the region), the pads feel where it is."""
+    name = "search"
+    instruction = "find the object in the dark region and lift it"
+    max_steps = 40
+    always_dim = True
+    region_m = 0.05
+
+    def sample(self, rng):
+        return {"obj": rng.uniform(-self.region_m, self.region_m, 2),
+                "start": rng.uniform(-0.02, 0.02, 2)}
+
+    def plan(self, env, blind):
+        xy = np.zeros(2) if blind else env.data.body("obj").xpos[:2].copy()
+        return xy, self.grip_n, None
+
+    def success(self, env):
+        return self.held(env)
+
+
+TASKS = {t.name: t for t in (
+    InsertTask("peg", "insert the peg into the hole",
+               plug=[("peg", (0, 0, 0), (0.01, 0.01, 0.03))], tip_z=-0.03,
+               slots=[(0.0, 0.01, 0.01)], clearance_m=0.0015),
+    InsertTask("usb", "plug the usb connector into the port",
+               plug=[("usb", (0, 0, 0), (0.012, 0.004, 0.03))], tip_z=-0.03,
+               slots=[(0.0, 0.012, 0.004)], clearance_m=0.0008, offset_max_m=0.006,
+               yaw_max_rad=0.5, max_steps=50),
+    InsertTask("power", "plug the power plug into the socket the right way round",
+               plug=[("housing", (0, 0, 0), (0.012, 0.008, 0.015)),
+                     ("prong_narrow", (-0.006, 0, -0.023), (0.0015, 0.003, 0.008)),
+                     ("prong_wide", (0.006, 0, -0.023), (0.003, 0.003, 0.008))],
+               tip_z=-0.031, slots=[(-0.006, 0.0015, 0.003), (0.006, 0.003, 0.003)],
+               clearance_m=0.001, offset_max_m=0.006, yaw_max_rad=np.pi / 2, polarised=True,
+               max_steps=70),
+    LiftTask(), SortTask(), SearchTask())}
+
+
+def make(name, **options):
+    """Build the env of a registered task. Options: rgb_size, tactile_size, dim, max_steps."""
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(sorted(TASKS))}")
+    return TactileEnv(TASKS[name], **options)
+
+
+def expert_policy(env, blind=False):
+    """Scripted expert on privileged state: a callable obs -> action (7,) float32. blind=True
+    uses nominal values for what only touch reveals (in-hand pose, slip, stiffness, hidden
+    position)."""
+    return env.task.expert(env, blind)
+
+
+# ----------------------------------------------------------------------------- demonstrations
+NOISE_STD = 0.1  # executed-action noise on the used motion dims (labels stay clean)
+
+
+def collect(task, episodes, seed, out_dir, noise_std=NOISE_STD, **options):
+    """Record expert demonstrations, one .npz per episode; returns the written paths.
+
+    The executed action is the expert's plus Gaussian noise (not on grip), while the stored
+    label is the expert's own action at every visited state, so demos show corrections.
+    Keys: rgb (T+1, H, W, 3) uint8, tactile (T+1, Ht, Wt, 3) uint8, state (T+1, 8) float32,
+    action (T, 8) float32 expert labels zero-padded, executed (T, 8) float32, action_mask (8,),
+    state_mask (8,) bool, instruction str, normal_force (T+1, 2) N, slip (T+1, 2) m/s,
+    shear (T+1, 2, 2) m, depth (T+1, 2, TAXELS, TAXELS) m, success bool, seed int,
+    control_hz int. Episode i uses reset seed and noise drawn from (seed, i): reproducible.
+    """
+    from tqdm import tqdm
+
+    os.makedirs(out_dir, exist_ok=True)
+    env = make(task, **options)
+    paths = []
+    noise_mask = env.action_mask.copy()
+    noise_mask[6:] = False
+    for i in tqdm(range(episodes), desc=f"collect {task}"):
+        ep_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
+        noise_rng = np.random.default_rng([seed, i, 1])
+        obs, info = env.reset(seed=ep_seed)
+        policy = expert_policy(env)
+        frames = {k: [obs[k]] for k in obs}
+        contact = {k: [info[k]] for k in ("normal_force", "slip", "shear", "depth")}
+        labels, executed = [], []
+        done = False
+        while not done:
+            label = np.zeros(MODEL_ACTION_DIM, dtype=np.float32)
+            label[:ACTION_DIM] = policy(obs)
+            label *= env.action_mask
+            act = label + noise_rng.normal(0.0, noise_std, MODEL_ACTION_DIM) * noise_mask
+            act = np.clip(act, -1, 1).astype(np.float32)
+            obs, _, terminated, truncated, info = env.step(act)
+            done = terminated or truncated
+            labels.append(label)
+            executed.append(act)
+            for k in frames:
+                frames[k].append(obs[k])
+            for k in contact:
+                contact[k].append(info[k])
+        path = os.path.join(out_dir, f"{task}_{i:05d}.npz")
+        np.savez_compressed(
+            path, **{k: np.stack(v) for k, v in frames.items()},
+            **{k: np.stack(v).astype(np.float32) for k, v in contact.items()},
+            action=np.stack(labels), executed=np.stack(executed),
+            action_mask=env.action_mask, state_mask=env.state_mask,
+            instruction=np.str_(env.instruction), success=np.bool_(info["success"]),
+            seed=np.int64(ep_seed), control_hz=np.int64(CONTROL_HZ))
+        paths.append(path)
+    env.close()
+    return paths
