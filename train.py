@@ -30,7 +30,7 @@ DATA_DIR = "data"
 RUN_DIR = "runs"
 # What a preset trains by default; every value can be overridden on the command line.
 TRAIN_DEFAULTS = {
-    "tiny": dict(episodes=100, steps=4000, batch_size=8, lr=1e-3, vae_steps=600, ema=0.999),
+    "tiny": dict(episodes=200, steps=6000, batch_size=8, lr=1e-3, vae_steps=600, ema=0.999),
     "full": dict(episodes=800, steps=60000, batch_size=1, lr=1e-5, vae_steps=0, ema=0.9999),
 }
 
