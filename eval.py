@@ -23,6 +23,7 @@ from tqdm import tqdm
 from tactile_wam import normalize, tokenize
 
 EVAL_SEED_BASE = 7_000_000  # trial i resets with seed EVAL_SEED_BASE + i; demos never use these
+VALIDATION_SEED_BASE = 8_000_000  # for choices such as EMA or raw weights, never the eval seeds
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple:
@@ -150,8 +151,8 @@ def tile(obs: dict, predicted, step: int, scale: int = 4) -> np.ndarray:
 
 
 def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execute=None,
-               steps=None, video_path=None, size=(32, 64)) -> list:
-    """Run `trials` episodes on seeds EVAL_SEED_BASE + i; returns per-trial outcome dicts."""
+               steps=None, video_path=None, size=(32, 64), seed_base=EVAL_SEED_BASE) -> list:
+    """Run `trials` episodes on seeds seed_base + i; returns per-trial outcome dicts."""
     import cv2
 
     import envs
@@ -160,7 +161,7 @@ def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execu
     wam = WAMPolicy(model, env.instruction, execute, steps) if policy == "model" else None
     results, writer = [], None
     for i in tqdm(range(trials), desc=f"eval {task} {policy}", leave=False):
-        seed = EVAL_SEED_BASE + i
+        seed = seed_base + i
         obs, info = env.reset(seed=seed)
         if policy == "model":
             wam.reset(seed)
@@ -201,6 +202,8 @@ def main(argv=None):
     p.add_argument("--weights", default="ema", choices=["ema", "raw"])
     p.add_argument("--out", help="JSON path (default: beside the checkpoint, or runs/)")
     p.add_argument("--no-video", action="store_true")
+    p.add_argument("--validation", action="store_true",
+                   help=f"seeds {VALIDATION_SEED_BASE} + i instead of the evaluation seeds")
     args = p.parse_args(argv)
     # A policy call is a batch of one: overhead-bound, and more threads only contend.
     torch.set_num_threads(1)
@@ -208,6 +211,7 @@ def main(argv=None):
     import train
 
     model, out_dir, size, name = None, train.RUN_DIR, (32, 64), args.policy
+    seed_base = VALIDATION_SEED_BASE if args.validation else EVAL_SEED_BASE
     if args.policy == "model":
         ckpt_path = args.ckpt or newest_checkpoint(args.task)
         if ckpt_path is None or not os.path.exists(ckpt_path):
@@ -217,19 +221,18 @@ def main(argv=None):
             return 1
         ckpt = train.load_checkpoint(ckpt_path)
         model = train.model_from_checkpoint(ckpt, args.weights)
-        overlap = set(ckpt.get("train_seeds", [])) & {EVAL_SEED_BASE + i for i in
-                                                      range(args.trials)}
+        overlap = set(ckpt.get("train_seeds", [])) & {seed_base + i for i in range(args.trials)}
         if overlap:
             raise ValueError(f"evaluation seeds {sorted(overlap)} were used for training")
         out_dir, size = os.path.dirname(ckpt_path), model.cfg.image_size
         name = f"{args.weights}"
         print(f"checkpoint {ckpt_path} (step {ckpt['step']}, variant {model.cfg.variant}, "
               f"{args.weights} weights)")
-    suffix = f"{args.task}-{name}{'-dim' if args.dim else ''}"
+    suffix = f"{args.task}-{name}{'-dim' if args.dim else ''}{'-val' if args.validation else ''}"
     video = None if args.no_video else os.path.join(out_dir, f"rollout-{suffix}.mp4")
     os.makedirs(out_dir, exist_ok=True)
     results = run_trials(args.task, args.policy, args.trials, args.dim, model, args.execute,
-                         args.steps, video, size)
+                         args.steps, video, size, seed_base)
     k, n = sum(r["success"] for r in results), len(results)
     lo, hi = wilson(k, n)
     line = f"{args.task}: {k}/{n} ({100 * k / n:.0f}%, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%)"

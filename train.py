@@ -318,6 +318,8 @@ def parse_args(argv=None):
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--bf16", action="store_true", help="bf16 autocast (default on CUDA)")
     p.add_argument("--fsdp", action="store_true", help="FSDP2 fully_shard instead of DDP")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a Config field, e.g. --set latent_channels=16")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = p.parse_args(argv)
     args.preset = args.preset or "tiny"
@@ -326,6 +328,25 @@ def parse_args(argv=None):
             setattr(args, key, value)
     args.name = args.name or f"{args.tasks.replace(',', '+')}-{args.variant}-{args.preset}"
     return args
+
+
+def config_overrides(pairs: list) -> dict:
+    """['latent_channels=16', 'image_size=(64,128)'] -> typed Config overrides."""
+    import ast
+    from dataclasses import fields
+
+    known = {f.name for f in fields(Config)}
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or key not in known:
+            raise ValueError(f"--set takes FIELD=VALUE with FIELD one of {sorted(known)}, "
+                             f"got {pair!r}")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
 
 
 def setup_distributed(device: str):
@@ -349,7 +370,8 @@ def main(argv=None):
     on_cuda = device.type == "cuda"
     if on_cuda:
         torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
-    cfg = Config.preset(args.preset, variant=args.variant, grad_checkpoint=on_cuda)
+    cfg = Config.preset(args.preset, variant=args.variant, grad_checkpoint=on_cuda,
+                        **config_overrides(args.set))
     run_dir = os.path.join(RUN_DIR, args.name)
     os.makedirs(run_dir, exist_ok=True)
     ckpt_path = os.path.join(run_dir, "ckpt.pt")
