@@ -686,7 +686,8 @@ def test_eval_without_checkpoint_says_what_to_run(workdir, capsys):
     assert "python train.py --tiny --tasks peg" in capsys.readouterr().err
 
 
-def test_two_processes_match_one(workdir):
+@pytest.mark.parametrize("wrapper, port", [("ddp", 29533), ("fsdp", 29534)])
+def test_two_processes_match_one(workdir, wrapper, port):
     import subprocess
     import sys
 
@@ -696,7 +697,8 @@ def test_two_processes_match_one(workdir):
     train.main(args + ["--name", "one"])
     root = os.path.dirname(os.path.abspath(__file__))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2",
-           "--master_port=29533", os.path.join(root, "train.py"), *args, "--name", "two"]
+           f"--master_port={port}", os.path.join(root, "train.py"), *args, "--name", "two"]
+    cmd += ["--fsdp"] if wrapper == "fsdp" else []
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": root}
     subprocess.run(cmd, check=True, env=env, timeout=300, capture_output=True)
     one, two = _params("runs/one/ckpt.pt"), _params("runs/two/ckpt.pt")
