@@ -398,7 +398,8 @@ def main(argv=None):
         pretrain_vae(model, episodes, args.vae_steps, vae_path, args.seed)
     if world > 1:
         dist.barrier()
-    pretrain_vae(model, episodes, args.vae_steps, vae_path, args.seed)
+    if rank > 0:  # the other ranks load what rank 0 cached
+        pretrain_vae(model, episodes, args.vae_steps, vae_path, args.seed)
 
     # 3. Normalisation (App. B) and the training windows with their latents.
     stats = fit_normalization(episodes)
