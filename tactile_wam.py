@@ -403,30 +403,31 @@ def rope_frequencies(head_dim: int) -> tuple:
     return (freqs(head_dim - 2 * d_hw), freqs(d_hw), freqs(d_hw)), freqs(head_dim)
 
 
-def rope_angles(layout: attn.TokenLayout, head_dim: int, video_hw: tuple,
-                tactile_tokens: int) -> torch.Tensor:
+def rope_angles(layout: attn.TokenLayout, head_dim: int, video_hw: tuple, tactile_tokens: int,
+                latents_per_block: int, actions_per_block: int) -> torch.Tensor:
     """(N, head_dim / 2) rotation angles: 3-D RoPE for video, 1-D RoPE for everything else.
 
-    Clean and noisy copies of a frame share their positions (teacher forcing). The 1-D position
-    of a tactile token is frame * patches + patch; of an action, its chunk index; of a state,
-    its block.
+    Clean and noisy copies of a frame share their positions (teacher forcing). The 1-D positions
+    share one time axis in units of latent frames x P, P = tactile patches per frame, so that
+    each block's touch, actions and state sit together: a tactile token at frame * P + patch,
+    the actions of a block spread over its frames, a block's state at its anchor frame.
     """
     (f_t, f_h, f_w), f_1d = rope_frequencies(head_dim)
-    g, frame = layout.group, layout.frame.double()
-    n = len(layout)
+    g, frame, block = layout.group, layout.frame.double(), layout.block.double()
     # Position of each token inside its frame, from its order within the group.
-    order = torch.zeros(n, dtype=torch.float64)
-    for grp in attn.GROUP_NAMES:
-        hit = g == attn.GROUP_NAMES.index(grp)
-        per = video_hw[0] * video_hw[1] if grp == "video" else tactile_tokens
-        order[hit] = (torch.arange(int(hit.sum()), dtype=torch.float64) % max(per, 1))
+    order = torch.zeros(len(layout), dtype=torch.float64)
+    for gid in (attn.VIDEO, attn.TACTILE_HISTORY, attn.FUTURE_TACTILE):
+        hit = g == gid
+        per = video_hw[0] * video_hw[1] if gid == attn.VIDEO else tactile_tokens
+        order[hit] = torch.arange(int(hit.sum()), dtype=torch.float64) % max(per, 1)
     row, col = torch.div(order, video_hw[1], rounding_mode="floor"), order % video_hw[1]
     video = torch.cat([frame[:, None] * f_t, row[:, None] * f_h, col[:, None] * f_w], dim=1)
-    pos = torch.where(g == attn.STATE, layout.block.double(), frame)
-    touch = (g == attn.TACTILE_HISTORY) | (g == attn.FUTURE_TACTILE)
-    pos = torch.where(touch, frame * tactile_tokens + order, pos)
-    one_d = pos[:, None] * f_1d
-    return torch.where((g == attn.VIDEO)[:, None], video, one_d).float()
+    p = float(tactile_tokens)
+    pos = frame * p + order  # tactile
+    pos = torch.where(g == attn.ACTION, p * (1 + frame * latents_per_block / actions_per_block),
+                      pos)
+    pos = torch.where(g == attn.STATE, p * (block - 1) * latents_per_block, pos)
+    return torch.where((g == attn.VIDEO)[:, None], video, pos[:, None] * f_1d).float()
 
 
 def apply_rope(x: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
@@ -434,6 +435,24 @@ def apply_rope(x: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
     cos, sin = angles.cos().to(x.dtype), angles.sin().to(x.dtype)
     x1, x2 = x[..., 0::2], x[..., 1::2]
     return torch.stack([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1).flatten(-2)
+
+
+def patchify(lat: torch.Tensor) -> torch.Tensor:
+    """(B, z, F, h, w) -> (B, F * h/2 * w/2, 4 z) 2x2 patches, channel last as in Wan's head."""
+    b, z, f, h, w = lat.shape
+    p = lat.view(b, z, f, h // 2, 2, w // 2, 2).permute(0, 2, 3, 5, 4, 6, 1)
+    return p.reshape(b, -1, 4 * z)
+
+
+def unpatchify(x: torch.Tensor, frames: int, grid: tuple) -> torch.Tensor:
+    """(B, F * gh * gw, 4 z) -> (B, z, F, 2 gh, 2 gw), the inverse of patchify.
+
+    Output index (q * 2 + r) * z + c is channel c at pixel offset (q, r) of its patch, the order
+    of Wan's unpatchify ('fhwpqrc -> cfphqwr'), so a Wan head checkpoint decodes correctly.
+    """
+    b = x.shape[0]
+    x = x.view(b, frames, grid[0], grid[1], 2, 2, -1).permute(0, 6, 1, 2, 4, 3, 5)
+    return x.reshape(b, -1, frames, 2 * grid[0], 2 * grid[1])
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -570,7 +589,8 @@ class TactileWAM(nn.Module):
             layout = attn.token_layout(cfg.blocks, cfg.latents_per_block, vh * vw // 4,
                                        th * tw // 4, cfg.actions_per_block, parts.tactile)
             allowed = attn.build_mask(layout, parts.videoclean)
-            angles = rope_angles(layout, d // cfg.heads, self.video_grid, th * tw // 4)
+            angles = rope_angles(layout, d // cfg.heads, self.video_grid, th * tw // 4,
+                                 cfg.latents_per_block, cfg.actions_per_block)
         self.layout = layout
         self.register_buffer("allowed", allowed, persistent=False)
         self.register_buffer("angles", angles, persistent=False)
@@ -606,9 +626,7 @@ class TactileWAM(nn.Module):
 
     def embed_tactile(self, lat: torch.Tensor) -> torch.Tensor:
         """(B, z, F, h, w) -> (B, F * h/2 * w/2, D) via 2x2 patches of 4z values."""
-        b, z, f, h, w = lat.shape
-        p = lat.view(b, z, f, h // 2, 2, w // 2, 2).permute(0, 2, 3, 5, 1, 4, 6)
-        return self.tactile_embedding(p.reshape(b, -1, 4 * z)) + self.tactile_modality
+        return self.tactile_embedding(patchify(lat)) + self.tactile_modality
 
     def embed_action(self, a: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """Eq. S3: actions (B, K, D_a) and noise levels (B, K) -> (B, K, D)."""
@@ -616,10 +634,7 @@ class TactileWAM(nn.Module):
         return self.action_time(x)
 
     def unpatchify(self, x: torch.Tensor, frames: int, grid: tuple) -> torch.Tensor:
-        """(B, F * gh * gw, z * 4) -> (B, z, F, 2 gh, 2 gw)."""
-        b, z = x.shape[0], self.cfg.latent_channels
-        x = x.view(b, frames, grid[0], grid[1], z, 2, 2).permute(0, 4, 1, 2, 5, 3, 6)
-        return x.reshape(b, z, frames, 2 * grid[0], 2 * grid[1])
+        return unpatchify(x, frames, grid)
 
     # ------------------------------------------------------------------ backbone
 
@@ -738,7 +753,8 @@ class TactileWAM(nn.Module):
             xt_t = interpolate(zt[:, :, 1:], eps_t, s_lat)
             parts_x += [self.embed_tactile(zt[:, :, :last_clean]), self.embed_tactile(xt_t)]
             bias = self.block_bias(tac_unit, batch["tactile_prev"], c)
-        t_tok = torch.where(layout.clean.to(dev), 0.0,
+        conditioning = (layout.clean | (layout.group == attn.STATE)).to(dev)  # t = 0
+        t_tok = torch.where(conditioning, 0.0,
                             t_block.gather(1, (layout.block.to(dev) - 1).clamp(min=0)
                                            .expand(b, -1)))  # (B, N)
         is_action = layout.group == attn.ACTION
@@ -859,6 +875,7 @@ class TactileWAM(nn.Module):
         sigmas = self.schedule.inference_sigmas(steps).tolist()
         for s, s_next in zip(sigmas[:-1], sigmas[1:]):
             t = torch.full((b, len(sub) - n_clean), s * cfg.train_levels, device=dev)
+            t[:, sub.group[n_clean:] == attn.STATE] = 0.0  # the state is clean conditioning
             noisy_x = [self.embed_video(x_v)]
             if parts.tactile:
                 noisy_x.append(self.embed_tactile(x_t))

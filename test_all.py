@@ -10,7 +10,8 @@ import torch
 import attention as attn
 import envs
 import proxy
-from tactile_wam import (PRESETS, VARIANTS, CausalVAE, Config, FlowSchedule, TactileWAM,
+from tactile_wam import (PRESETS, VARIANTS, CausalVAE, Config, FlowSchedule, TactileWAM, patchify,
+                         unpatchify,
                          check_batch, count_parameters, euler_step, example_batch, interpolate,
                          mosaic, normalize, predict_x0, unnormalize, velocity_target)
 
@@ -197,6 +198,33 @@ def test_flex_attention_matches_sdpa():
     except Exception as err:  # FlexAttention needs a compiler toolchain on some CPUs
         pytest.skip(f"FlexAttention unavailable here: {err}")
     torch.testing.assert_close(flex, attn.attend(q, k, v, mask, "sdpa"), atol=1e-5, rtol=1e-5)
+
+def test_patch_order_is_wans():
+    lat = torch.randn(2, 5, 3, 4, 6)
+    tokens = patchify(lat)
+    assert tokens.shape == (2, 3 * 2 * 3, 20)
+    torch.testing.assert_close(unpatchify(tokens, 3, (2, 3)), lat, rtol=0, atol=0)
+    # Wan: value (q * 2 + r) * z + c of token (f, h, w) is channel c at pixel (2h + q, 2w + r).
+    f, h, w, q, r, c = 1, 1, 2, 1, 0, 3
+    token = (f * 2 + h) * 3 + w
+    assert tokens[0, token, (q * 2 + r) * 5 + c] == lat[0, c, f, 2 * h + q, 2 * w + r]
+
+
+def test_rope_puts_each_blocks_touch_actions_and_state_together():
+    model = TactileWAM(Config.preset("tiny", blocks=3, latents_per_block=2))
+    lay, cfg = model.layout, model.cfg
+    p = model.tactile_grid[0] * model.tactile_grid[1]
+    # Channel 0 rotates with frequency 1: its angle is the 1-D position itself.
+    pos = model.angles[:, 0].double()
+    for c in range(1, cfg.blocks + 1):
+        touch = pos[(lay.group == attn.FUTURE_TACTILE) & (lay.block == c)]
+        action = pos[(lay.group == attn.ACTION) & (lay.block == c)]
+        state = pos[(lay.group == attn.STATE) & (lay.block == c)]
+        assert touch.min() <= action.min() and action.max() <= touch.max() + p
+        assert state.item() == p * (c - 1) * cfg.latents_per_block  # the anchor frame
+    noisy = (lay.group == attn.FUTURE_TACTILE) & (lay.frame == 1)
+    clean = (lay.group == attn.TACTILE_HISTORY) & (lay.frame == 1)
+    torch.testing.assert_close(model.angles[noisy], model.angles[clean])  # shared copies
 
 # ----------------------------------------------------------------------------- VAE and images
 
