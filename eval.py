@@ -199,7 +199,8 @@ def main(argv=None):
     p.add_argument("--dim", action="store_true", help="dim light and camera noise")
     p.add_argument("--execute", type=int, help="actions executed per chunk (default: all)")
     p.add_argument("--steps", type=int, help="Euler steps per block (default: the preset's)")
-    p.add_argument("--weights", default="ema", choices=["ema", "raw"])
+    p.add_argument("--weights", default="raw", choices=["raw", "ema"],
+                   help="raw weights or their EMA; raw won on the validation seeds (README)")
     p.add_argument("--out", help="JSON path (default: beside the checkpoint, or runs/)")
     p.add_argument("--no-video", action="store_true")
     p.add_argument("--validation", action="store_true",
