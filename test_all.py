@@ -680,8 +680,8 @@ def test_end_to_end_smoke(workdir):
     for name in ("ckpt.pt", "config.json", "log.jsonl", "loss.png"):
         assert (run / name).exists(), name
     assert evaluate.main(["--task", "peg", "--trials", "1", "--steps", "1"]) == 0
-    result = json.loads((run / "eval-peg-ema.json").read_text())
-    assert result["trials"] == 1 and (run / "rollout-peg-ema.mp4").stat().st_size > 0
+    result = json.loads((run / "eval-peg-raw.json").read_text())
+    assert result["trials"] == 1 and (run / "rollout-peg-raw.mp4").stat().st_size > 0
 
 
 def test_resume_gives_the_same_losses(workdir):
