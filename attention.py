@@ -47,6 +47,10 @@ class TokenLayout:
     def select(self, keep: torch.Tensor) -> "TokenLayout":
         return TokenLayout(self.group[keep], self.block[keep], self.clean[keep], self.frame[keep])
 
+    def conditioning(self) -> torch.Tensor:
+        """Tokens at noise level 0: the clean copies and the state (conditioning, as DreamZero)."""
+        return self.clean | (self.group == STATE)
+
     def where(self, group: int, clean: bool | None = None) -> torch.Tensor:
         hit = self.group == group
         return hit if clean is None else hit & (self.clean == clean)

@@ -633,9 +633,6 @@ class TactileWAM(nn.Module):
         x = torch.cat([self.action_embedding(a), sinusoidal(t, self.cfg.dim)], dim=-1)
         return self.action_time(x)
 
-    def unpatchify(self, x: torch.Tensor, frames: int, grid: tuple) -> torch.Tensor:
-        return unpatchify(x, frames, grid)
-
     # ------------------------------------------------------------------ backbone
 
     def run_blocks(self, x, t, context, angles, mask, caches=None):
@@ -747,14 +744,16 @@ class TactileWAM(nn.Module):
         bias = None
         if parts.tactile:
             eps_t = noise["tactile"].to(dev)
-            zt, tac_unit = batch.get("tactile_latents"), to_unit(batch["tactile"].to(dev),
-                                                                 cfg.tactile_size)
-            zt = (self.encode(batch["tactile"], cfg.tactile_size)[0] if zt is None else zt).to(dev)
+            tac_unit = to_unit(batch["tactile"].to(dev), cfg.tactile_size)
+            zt = batch.get("tactile_latents")
+            if zt is None:
+                with torch.no_grad():
+                    zt = self.vae.encode(vae_input(tac_unit))
+            zt = zt.to(dev)
             xt_t = interpolate(zt[:, :, 1:], eps_t, s_lat)
             parts_x += [self.embed_tactile(zt[:, :, :last_clean]), self.embed_tactile(xt_t)]
             bias = self.block_bias(tac_unit, batch["tactile_prev"], c)
-        conditioning = (layout.clean | (layout.group == attn.STATE)).to(dev)  # t = 0
-        t_tok = torch.where(conditioning, 0.0,
+        t_tok = torch.where(layout.conditioning().to(dev), 0.0,
                             t_block.gather(1, (layout.block.to(dev) - 1).clamp(min=0)
                                            .expand(b, -1)))  # (B, N)
         is_action = layout.group == attn.ACTION
@@ -767,7 +766,7 @@ class TactileWAM(nn.Module):
 
         # Heads on the noisy tokens.
         n_frames = c * lpb
-        v_video = self.unpatchify(self.head.head(feats[:, layout.where(attn.VIDEO, False)]),
+        v_video = unpatchify(self.head.head(feats[:, layout.where(attn.VIDEO, False)]),
                                   n_frames, self.video_grid)
         v_action = self.action_head(feats[:, is_action])
         logs = {}
@@ -778,7 +777,7 @@ class TactileWAM(nn.Module):
         total = l_video + l_action
         logs["tactile"] = logs["proxy"] = 0.0
         if parts.tactile:
-            v_touch = self.unpatchify(self.tactile_head(feats[:, layout.where(
+            v_touch = unpatchify(self.tactile_head(feats[:, layout.where(
                 attn.FUTURE_TACTILE)]), n_frames, self.tactile_grid)
             l_touch = self._weighted(v_touch, velocity_target(zt[:, :, 1:], eps_t), weight, None,
                                      "tactile", logs)
@@ -874,12 +873,12 @@ class TactileWAM(nn.Module):
 
         sigmas = self.schedule.inference_sigmas(steps).tolist()
         for s, s_next in zip(sigmas[:-1], sigmas[1:]):
-            t = torch.full((b, len(sub) - n_clean), s * cfg.train_levels, device=dev)
-            t[:, sub.group[n_clean:] == attn.STATE] = 0.0  # the state is clean conditioning
+            t = torch.where(sub.conditioning()[n_clean:].to(dev), 0.0, s * cfg.train_levels)
+            t = t.expand(b, -1)
             noisy_x = [self.embed_video(x_v)]
             if parts.tactile:
                 noisy_x.append(self.embed_tactile(x_t))
-            noisy_x += [self.embed_action(x_a, t[:, : k_act]), state]
+            noisy_x += [self.embed_action(x_a, t[:, sub.group[n_clean:] == attn.ACTION]), state]
             noisy_x = torch.cat(noisy_x, dim=1)
             if use_cache:
                 feats, _ = self.run_blocks(noisy_x, t, context, angles[n_clean:],
@@ -889,10 +888,10 @@ class TactileWAM(nn.Module):
                                            torch.cat([zeros, t], 1), context, angles, mask)
                 feats = feats[:, n_clean:]
             g = sub.group[n_clean:]
-            v_v = self.unpatchify(self.head.head(feats[:, g == attn.VIDEO]), lpb, self.video_grid)
+            v_v = unpatchify(self.head.head(feats[:, g == attn.VIDEO]), lpb, self.video_grid)
             x_v = euler_step(x_v, v_v, s, s_next)
             if parts.tactile:
-                v_t = self.unpatchify(self.tactile_head(feats[:, g == attn.FUTURE_TACTILE]), lpb,
+                v_t = unpatchify(self.tactile_head(feats[:, g == attn.FUTURE_TACTILE]), lpb,
                                       self.tactile_grid)
                 x_t = euler_step(x_t, v_t, s, s_next)
             x_a = euler_step(x_a, self.action_head(feats[:, g == attn.ACTION]), s, s_next)
