@@ -1,19 +1,31 @@
-"""Speed of the model on this machine: prints medians and ratios, asserts nothing.
+"""Speeds, tables and pictures on this machine: prints medians and ratios, asserts nothing.
 
-    python bench.py                # tiny: train step (fp32, bf16), policy call with/without cache
-    python bench.py --repeats 50
+    python bench.py                            # = model: train step (fp32, bf16), policy calls
+    python bench.py model --repeats 50
+    python bench.py table  [--seeds 50]        # expert / tactile-blind success per task
+    python bench.py env-speed [--steps 300]    # control steps/s, tiny and 320x160
+    python bench.py random [--episodes 200]    # random actions: no NaN, warnings, runaways
+    python bench.py collect --task peg [--episodes 100]   # demo collection time
+    python bench.py video --task peg [--out media]        # MP4 + PNG strip of an expert run
 
 Figures for the whole default run (wall time, peak memory) come from timing the run itself:
     /usr/bin/time -v python train.py --tiny     # 'Maximum resident set size'
 """
 
 import argparse
+import os
 import statistics
 import time
 
+import cv2
+import numpy as np
 import torch
 
+import envs
 from tactile_wam import Config, TactileWAM, count_parameters, example_batch
+
+PAPER_SIZE = (160, 320)  # (H, W) of the paper's video frames and tactile mosaics
+RUNAWAY_N = 200.0  # a pad force above this at a control step counts as a runaway contact
 
 
 def median_ms(fn, repeats: int, warmup: int = 3) -> float:
@@ -27,11 +39,8 @@ def median_ms(fn, repeats: int, warmup: int = 3) -> float:
     return 1000 * statistics.median(times)
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--repeats", type=int, default=30)
-    p.add_argument("--batch-size", type=int, default=8)
-    args = p.parse_args()
+def model_speed(args):
+    """Tiny training step (fp32, bf16) and policy calls with and without the cache."""
     torch.manual_seed(0)
 
     t = time.perf_counter()
@@ -76,6 +85,179 @@ def main():
         print(f"policy call, block {block}, {cfg.sample_steps} Euler steps, 1 thread: "
               f"{cached:.1f} ms with the clean-past cache, {plain:.1f} ms without "
               f"(x{plain / cached:.2f})")
+
+
+# ----------------------------------------------------------------------------- envs
+
+
+def rollout(env, seed, blind=False):
+    """One expert episode; returns (success, steps, frames) with frames = [(obs, info), ...]."""
+    obs, info = env.reset(seed=seed)
+    policy = envs.expert_policy(env, blind)
+    frames = [(obs, info)]
+    for t in range(env.max_steps):
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        frames.append((obs, info))
+        if terminated or truncated:
+            break
+    return info["success"], t + 1, frames
+
+
+def success_table(seeds):
+    print(f"{'task':8s} {'expert':>12s} {'blind':>12s} {'steps':>6s}")
+    for name in envs.TASKS:
+        env = envs.make(name)
+        row = []
+        for blind in (False, True):
+            ok = 0
+            lengths = []
+            for seed in range(seeds):
+                success, steps, _ = rollout(env, seed, blind)
+                ok += success
+                lengths.append(steps)
+            row.append(f"{ok}/{seeds} ({100 * ok / seeds:.0f}%)")
+            if not blind:
+                mean_steps = np.mean(lengths)
+        print(f"{name:8s} {row[0]:>12s} {row[1]:>12s} {mean_steps:6.1f}")
+
+
+def speed(steps):
+    """Control steps/s with physics, both pads and both camera views, one process."""
+    for size in ((32, 64), PAPER_SIZE):
+        for name in envs.TASKS:
+            env = envs.make(name, rgb_size=size, tactile_size=size)
+            rng = np.random.default_rng(0)
+            env.reset(seed=0)
+            t0 = time.perf_counter()
+            for i in range(steps):
+                _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 7))
+                if term or trunc:
+                    env.reset(seed=i)
+            rate = steps / (time.perf_counter() - t0)
+            print(f"{name:8s} rgb+tactile {size[0]}x{size[1]}: {rate:6.0f} steps/s")
+
+
+def random_episodes(episodes):
+    for name in envs.TASKS:
+        env = envs.make(name)
+        rng = np.random.default_rng(0)
+        bad, peak, steps = 0, 0.0, 0
+        for seed in range(episodes):
+            env.reset(seed=seed)
+            for _ in range(env.max_steps):
+                obs, _, term, trunc, info = env.step(rng.uniform(-1, 1, 7))
+                steps += 1
+                peak = max(peak, float(info["normal_force"].max()))
+                finite = np.isfinite(env.data.qpos).all() and np.isfinite(obs["state"]).all()
+                if not finite or info["normal_force"].max() > RUNAWAY_N:
+                    bad += 1
+                    break
+                if term or trunc:
+                    break
+            warnings = sum(w.number for w in env.data.warning)
+            bad += warnings > 0
+        print(f"{name:8s} {episodes} random episodes, {steps} steps: {bad} bad "
+              f"(NaN, MuJoCo warning or force > {RUNAWAY_N:.0f} N); peak pad force {peak:.1f} N")
+
+
+def collect_time(task, episodes, out):
+    t0 = time.perf_counter()
+    paths = envs.collect(task, episodes, 0, out)
+    ok = sum(bool(np.load(p)["success"]) for p in paths)
+    print(f"collected {len(paths)} {task} demos in {time.perf_counter() - t0:.1f} s, "
+          f"{ok} successful, in {out}")
+
+
+# ----------------------------------------------------------------------------- pictures
+
+
+def plot_contact(infos, width, height, cursor=None):
+    """Normal force and slip of both pads over time, drawn with cv2 (no matplotlib)."""
+    img = np.full((height, width, 3), 255, np.uint8)
+    force = np.array([i["normal_force"] for i in infos])  # (T, 2)
+    slip = np.array([i["slip"] for i in infos])  # (T, 2)
+    pad = 40
+    x = pad + np.arange(len(infos)) * (width - 2 * pad) / max(1, len(infos) - 1)
+    half = (height - 30) // 2
+    panels = (("normal force [N]", force, 20), ("slip [m/s]", slip, 20 + half))
+    for label, series, top in panels:
+        peak = max(series.max(), 1e-6)
+        cv2.rectangle(img, (pad, top), (width - pad, top + half - 15), (200, 200, 200), 1)
+        cv2.putText(img, f"{label}  max {peak:.3g}", (pad + 4, top + 12),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        for k, colour in ((0, (200, 60, 30)), (1, (30, 90, 200))):  # left red, right blue
+            y = top + half - 15 - series[:, k] / peak * (half - 30)
+            pts = np.stack([x, y], 1).round().astype(np.int32)
+            cv2.polylines(img, [pts], False, colour, 1, cv2.LINE_AA)
+    cv2.putText(img, "left pad", (width - pad - 140, height - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                (200, 60, 30), 1, cv2.LINE_AA)
+    cv2.putText(img, "right pad", (width - pad - 70, height - 8), cv2.FONT_HERSHEY_SIMPLEX,
+                0.4, (30, 90, 200), 1, cv2.LINE_AA)
+    if cursor is not None:
+        cx = int(round(x[cursor]))
+        cv2.line(img, (cx, 15), (cx, height - 20), (0, 0, 0), 1)
+    return img
+
+
+def pictures(task, out, seed=0, columns=6):
+    """MP4 of an expert episode at the paper's resolution, and a PNG strip of some frames."""
+    os.makedirs(out, exist_ok=True)
+    env = envs.make(task, rgb_size=PAPER_SIZE, tactile_size=PAPER_SIZE)
+    success, steps, frames = rollout(env, seed)
+    infos = [info for _, info in frames]
+    width = PAPER_SIZE[1]
+    path_mp4 = os.path.join(out, f"{task}_expert.mp4")
+    video = None
+    for t, (obs, _) in enumerate(frames):
+        frame = np.concatenate([obs["rgb"], obs["tactile"], plot_contact(infos, width, 160, t)])
+        if video is None:
+            video = cv2.VideoWriter(path_mp4, cv2.VideoWriter_fourcc(*"mp4v"), envs.CONTROL_HZ,
+                                    (frame.shape[1], frame.shape[0]))
+        video.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    video.release()
+    picks = np.linspace(0, len(frames) - 1, columns).round().astype(int)
+    cols = []
+    for t in picks:
+        obs = frames[t][0]
+        col = np.concatenate([obs["rgb"], obs["tactile"]])
+        cv2.putText(col, f"t={t}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1,
+                    cv2.LINE_AA)
+        cols.append(col)
+    strip = np.concatenate(cols, axis=1)
+    plot = plot_contact(infos, strip.shape[1], 200)
+    title = np.full((24, strip.shape[1], 3), 255, np.uint8)
+    cv2.putText(title, f"{task}: '{env.instruction}'  success={success}  steps={steps}  "
+                "(rows: [front | wrist] camera, [left | right] tactile pad)", (6, 17),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    path_png = os.path.join(out, f"{task}_expert.png")
+    cv2.imwrite(path_png, cv2.cvtColor(np.concatenate([title, strip, plot]), cv2.COLOR_RGB2BGR))
+    print(f"wrote {path_mp4} ({len(frames)} frames) and {path_png}; success={success}")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("command", nargs="?", default="model",
+                   choices=("model", "table", "env-speed", "random", "collect", "video"))
+    p.add_argument("--repeats", type=int, default=30)
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--task", default="peg", choices=sorted(envs.TASKS))
+    p.add_argument("--seeds", type=int, default=50)
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--episodes", type=int, default=None)
+    p.add_argument("--out", default="media")
+    a = p.parse_args(argv)
+    if a.command == "model":
+        model_speed(a)
+    elif a.command == "table":
+        success_table(a.seeds)
+    elif a.command == "env-speed":
+        speed(a.steps)
+    elif a.command == "random":
+        random_episodes(a.episodes or 200)
+    elif a.command == "collect":
+        collect_time(a.task, a.episodes or 100, os.path.join(a.out, f"demos_{a.task}"))
+    else:
+        pictures(a.task, a.out)
 
 
 if __name__ == "__main__":
