@@ -14,12 +14,15 @@ Who may read whom, for a query of block i (every token also reads itself):
     noisy video     clean video of blocks < i; noisy video, action and state of block i
     noisy touch     clean video and touch of blocks < i; noisy video, touch, action, state of i
     action          as noisy touch
-    state           itself (conditioning)
+    state           itself (it is conditioning, as in DreamZero)
 
 Without VideoClean, video queries also read the touch keys the block-causal rule admits.
-With it (Eq. 10), no video query reads a tactile key. Action tokens read touch, so a video query
-that read them would receive touch one layer later; VideoClean therefore also closes the
-video -> action path, which makes the visual stream exactly independent of touch (tested).
+VideoClean (Eq. 10) has two readings, `Config.videoclean_rule`:
+    literal  no video query reads a tactile key; noisy video still reads its block's action
+             (the paper's rule, the default). Action tokens read touch, so from the second
+             layer on touch can reach video through them.
+    closed   video queries read no action keys either, which makes the visual stream exactly
+             independent of touch at any depth (tested).
 """
 
 from dataclasses import dataclass
@@ -47,9 +50,15 @@ class TokenLayout:
     def select(self, keep: torch.Tensor) -> "TokenLayout":
         return TokenLayout(self.group[keep], self.block[keep], self.clean[keep], self.frame[keep])
 
-    def conditioning(self) -> torch.Tensor:
-        """Tokens at noise level 0: the clean copies and the state (conditioning, as DreamZero)."""
-        return self.clean | (self.group == STATE)
+    def levels(self, block_level: torch.Tensor) -> torch.Tensor:
+        """Per-token noise levels (B, N) from per-block levels (B, C): 0 on clean copies.
+
+        Noisy video and touch, actions and the state take their block's level; DreamZero gives a
+        state token its block's action timestep (its `timestep_action[:, ::stride]`).
+        """
+        per_block = block_level.gather(1, (self.block.to(block_level.device) - 1).clamp(min=0)
+                                       .expand(block_level.shape[0], -1))
+        return torch.where(self.clean.to(block_level.device), 0.0, per_block)
 
     def where(self, group: int, clean: bool | None = None) -> torch.Tensor:
         hit = self.group == group
@@ -92,8 +101,14 @@ def token_layout(blocks: int, latents_per_block: int, video_tokens_per_frame: in
     return TokenLayout(torch.cat(group), torch.cat(block), torch.cat(clean), torch.cat(frame))
 
 
-def build_mask(layout: TokenLayout, videoclean: bool) -> torch.Tensor:
+VIDEOCLEAN_RULES = ("literal", "closed")
+BIAS_KEYS = ("future", "future+anchor")
+
+
+def build_mask(layout: TokenLayout, videoclean: bool, rule: str = "literal") -> torch.Tensor:
     """Boolean allowed-matrix (N_query, N_key): True where query q may read key k."""
+    if rule not in VIDEOCLEAN_RULES:
+        raise ValueError(f"videoclean rule must be one of {VIDEOCLEAN_RULES}, got {rule=}")
     g, b, c = layout.group, layout.block, layout.clean
     gq, gk, bq, bk, cq, ck = g[:, None], g[None, :], b[:, None], b[None, :], c[:, None], c[None, :]
     video_q, video_k = gq == VIDEO, gk == VIDEO
@@ -104,32 +119,39 @@ def build_mask(layout: TokenLayout, videoclean: bool) -> torch.Tensor:
     clean_upto = ck & (bk <= bq)  # clean keys of blocks <= i
     past = ck & (bk < bq)  # clean keys of blocks < i
     own = ~ck & (bk == bq)  # noisy video and touch, action and state of block i
-    # Video reads touch, and action (which reads touch), only without VideoClean (Eq. 10).
+    # Video reads touch only without VideoClean (Eq. 10); the closed rule also keeps it off
+    # the action keys, which carry touch from the second layer on.
     vt = not videoclean
     video_sees = video_k | (touch_k & vt)
+    video_reads_action = vt or rule == "literal"
 
     clean_video = video_q & cq & clean_upto & video_sees
     clean_touch = touch_q & cq & clean_upto & (video_k | touch_k)
-    noisy_video = video_q & ~cq & ((past & video_sees) | (own & (video_sees | state_k
-                                                                 | (action_k & vt))))
+    own_video = video_sees | state_k | (action_k & video_reads_action)
+    noisy_video = video_q & ~cq & ((past & video_sees) | (own & own_video))
     readers = (touch_q | (gq == ACTION)) & ~cq & (past | own)
     allowed = clean_video | clean_touch | noisy_video | readers
     return allowed | torch.eye(len(layout), dtype=torch.bool)
 
 
-def bias_matrix(layout: TokenLayout, block_bias: torch.Tensor,
-                latents_per_block: int) -> torch.Tensor:
+def bias_matrix(layout: TokenLayout, block_bias: torch.Tensor, latents_per_block: int,
+                keys: str = "future") -> torch.Tensor:
     """Touch-aware bias B^tau (Eq. 13 / S8): (B, N, N), zero except action -> touch of its block.
 
     block_bias: (B, C) with b_c for blocks 1..C. An action query of block i receives b_i on the
-    noisy future touch of block i and on the clean touch at its anchor u_i, the newest clean
-    latent frame it may read ((i - 1) L).
+    tactile keys of block i, its noisy future touch (`keys="future"`, Eq. 13 indexes the bias by
+    the key's block). `"future+anchor"` also biases the clean touch at its anchor u_i, the
+    newest clean latent frame it may read ((i - 1) L), which belongs to block i - 1.
     """
+    if keys not in BIAS_KEYS:
+        raise ValueError(f"bias keys must be one of {BIAS_KEYS}, got {keys=}")
     g, b, f = layout.group, layout.block, layout.frame
     is_action_q = (g == ACTION)[:, None]
-    future = (g == FUTURE_TACTILE)[None, :] & (b[None, :] == b[:, None])
-    anchor = (g == TACTILE_HISTORY)[None, :] & (f[None, :] == (b[:, None] - 1) * latents_per_block)
-    hit = is_action_q & (future | anchor)  # (N, N)
+    hit = (g == FUTURE_TACTILE)[None, :] & (b[None, :] == b[:, None])
+    if keys == "future+anchor":
+        hit = hit | ((g == TACTILE_HISTORY)[None, :]
+                     & (f[None, :] == (b[:, None] - 1) * latents_per_block))
+    hit = is_action_q & hit  # (N, N)
     per_query = block_bias.gather(1, (b - 1).clamp(min=0)[None].expand(block_bias.shape[0], -1))
     return hit[None] * per_query[:, :, None]  # (B, N, N)
 

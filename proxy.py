@@ -85,6 +85,15 @@ def touch_bias(f_obs: torch.Tensor, alpha: float, theta: float, temperature: flo
     return (alpha * score).clamp(0.0, b_max)
 
 
-def proxy_loss(f_hat: torch.Tensor, f_star: torch.Tensor, weight: float = PROXY_WEIGHT):
-    """Eq. 15: weight * SmoothL1(F_hat, F*), mean over every element."""
-    return weight * F.smooth_l1_loss(f_hat, f_star)
+def proxy_loss(f_hat: torch.Tensor, f_star: torch.Tensor, weight: float = PROXY_WEIGHT,
+               valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. 15: weight * SmoothL1(F_hat, F*) on (B, C, n, 6) proxies.
+
+    valid: optional bool (B, C, n), False for transitions into frames past an episode's end.
+    Each sample averages over its valid elements, then samples are averaged; with every
+    transition valid this is the mean over every element.
+    """
+    err = F.smooth_l1_loss(f_hat, f_star, reduction="none").mean(-1)  # (B, C, n)
+    valid = torch.ones_like(err) if valid is None else valid.to(err.dtype)
+    per_sample = (err * valid).sum((1, 2)) / valid.sum((1, 2)).clamp(min=1)
+    return weight * per_sample.mean()

@@ -5,6 +5,7 @@ data; x_s = (1 - s) x0 + s eps and the model predicts the velocity v = eps - x0 
 """
 
 import math
+from collections import defaultdict
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -65,7 +66,8 @@ class Config:
     # flow matching and losses
     train_levels: int = 1000  # discrete training noise levels
     shift: float = 5.0  # Wan's sigma shift, s' = shift s / (1 + (shift - 1) s)
-    sample_steps: int = 10  # Euler steps per block at inference
+    sample_steps: int = 10  # Euler steps per block at inference (DreamZero: 16 UniPC, CFG 5)
+    execute: int = 8  # actions executed from each predicted chunk before replanning (Sec. 5)
     lambda_tactile: float = 1.0  # lambda_tau; the paper does not give its value
     lambda_proxy: float = 0.05  # Eq. 15
     # touch-aware bias (Eq. 11-12); the paper gives no values, these suit our Phi scale
@@ -73,6 +75,11 @@ class Config:
     bias_theta: float = 0.002
     bias_temperature: float = 0.01
     bias_max: float = 2.0
+    # readings where the paper leaves a choice (README, "Choices")
+    videoclean_rule: str = "literal"  # Eq. 10 as written; "closed" also blocks video -> action
+    bias_keys: str = "future"  # Eq. 13: the key's block; "future+anchor" adds the anchor latent
+    proxy_anchor: str = "observed"  # Eq. S9's I_{u_c}: decoded from observed latents, or
+    #                                 "predicted" (decoded from block c - 1's prediction)
     # variant and numerics
     variant: str = "full"
     attention: str = "sdpa"  # or "flex" (CUDA)
@@ -92,6 +99,13 @@ class Config:
                 raise ValueError(f"{name} must be divisible by 2 * spatial_factor, got {size}")
         if self.blocks < 1 or self.latents_per_block < 1 or self.actions_per_block < 1:
             raise ValueError(f"need at least one block, latent and action: {self.blocks=}")
+        if not 1 <= self.execute <= self.actions_per_block:
+            raise ValueError(f"execute must be in 1..{self.actions_per_block}, got {self.execute=}")
+        choices = {"videoclean_rule": attn.VIDEOCLEAN_RULES, "bias_keys": attn.BIAS_KEYS,
+                   "proxy_anchor": ("observed", "predicted"), "attention": ("sdpa", "flex")}
+        for name, valid in choices.items():
+            if getattr(self, name) not in valid:
+                raise ValueError(f"{name} must be one of {valid}, got {getattr(self, name)!r}")
 
     @classmethod
     def preset(cls, name: str, variant: str = "full", **overrides) -> "Config":
@@ -130,11 +144,12 @@ PRESETS = {
     # 30 x 3072 Wan2.2-TI2V-5B backbone: 4,999,787,712 parameters, about 5.04 B with our
     # tactile/action/state modules (test_full_preset_on_meta pins 4.8-5.3 B).
     "full": {},
-    # Every structural feature at widths that train on two CPU cores: about 0.9 M parameters.
+    # Every structural feature at widths that train on two CPU cores: 1.36 M parameters
+    # (test_tiny_preset_parameter_count).
     "tiny": dict(dim=128, depth=4, heads=4, ffn_dim=512, freq_dim=64, text_dim=32, text_len=32,
                  action_hidden=128, latent_channels=8, spatial_factor=8, vae_width=16,
                  image_size=(32, 64), tactile_size=(32, 64), blocks=2, latents_per_block=1,
-                 actions_per_block=4, shift=1.0, sample_steps=8),
+                 actions_per_block=4, shift=1.0, sample_steps=8, execute=4),
 }
 
 # ----------------------------------------------------------------------------- batch contract
@@ -161,7 +176,8 @@ def check_batch(cfg: Config, batch: dict) -> int:
     spec = batch_spec(cfg)
     latent = (None, cfg.latent_channels, cfg.latent_frames)
     optional = {"video_latents": (latent + cfg.latent_hw(cfg.image_size), torch.float32, None),
-                "tactile_latents": (latent + cfg.latent_hw(cfg.tactile_size), torch.float32, None)}
+                "tactile_latents": (latent + cfg.latent_hw(cfg.tactile_size), torch.float32, None),
+                "frame_valid": ((None, cfg.frames), torch.bool, None)}
     spec.update({k: v for k, v in optional.items() if k in batch})
     size = None
     for key, (shape, dtype, bounds) in spec.items():
@@ -369,8 +385,10 @@ class FlowSchedule(nn.Module):
         super().__init__()
         s = torch.linspace(1, 0, levels + 1)[:-1]  # level 0 is pure noise, never exactly data
         sigma = shift_sigma(s, shift)
-        # A bump centred on the middle levels, normalised to unit mean over the levels.
-        w = torch.exp(-2 * ((sigma * levels - levels / 2) / levels) ** 2)
+        # DreamZero's training weights: a bump over t = levels * sigma, minus its minimum (so
+        # near-pure noise gets almost none), scaled to unit mean over the levels.
+        y = torch.exp(-2 * ((sigma * levels - levels / 2) / levels) ** 2)
+        w = y - y.min()
         self.register_buffer("sigmas", sigma, persistent=False)
         self.register_buffer("weights", w / w.mean(), persistent=False)
         self.shift = shift
@@ -588,7 +606,7 @@ class TactileWAM(nn.Module):
             self.schedule = FlowSchedule(cfg.train_levels, cfg.shift)
             layout = attn.token_layout(cfg.blocks, cfg.latents_per_block, vh * vw // 4,
                                        th * tw // 4, cfg.actions_per_block, parts.tactile)
-            allowed = attn.build_mask(layout, parts.videoclean)
+            allowed = attn.build_mask(layout, parts.videoclean, cfg.videoclean_rule)
             angles = rope_angles(layout, d // cfg.heads, self.video_grid, th * tw // 4,
                                  cfg.latents_per_block, cfg.actions_per_block)
         self.layout = layout
@@ -636,7 +654,11 @@ class TactileWAM(nn.Module):
     # ------------------------------------------------------------------ backbone
 
     def run_blocks(self, x, t, context, angles, mask, caches=None):
-        """x: (B, N, D), t: (B, N) noise levels in [0, 1000); returns (features, per-layer kv)."""
+        """x: (B, N, D), t: (B, N) noise levels in [0, 1000).
+
+        Returns the last block's output (B, N, D), the time embedding e0 (B, N, D) and each
+        layer's (k, v) of these tokens.
+        """
         e0 = self.time_embedding(sinusoidal(t, self.cfg.freq_dim))  # (B, N, D)
         e = self.time_projection(e0).unflatten(-1, (6, self.cfg.dim))  # (B, N, 6, D)
         kvs = []
@@ -647,7 +669,61 @@ class TactileWAM(nn.Module):
             else:
                 x, kv = block(x, e, context, angles, mask, cache)
             kvs.append(kv)
-        return self.head.features(x, e0), kvs
+        return x, e0, kvs
+
+    def embed_tokens(self, layout: attn.TokenLayout, inputs: dict, t: torch.Tensor):
+        """The token sequence of `layout` from its inputs, in layout order -> (B, N, D).
+
+        inputs: clean_video, video (noisy), clean_tactile, tactile (noisy) latents
+        (B, z, F, h, w); action (B, K, D_a) noisy actions; state (B, C', D_a). A missing key
+        has no tokens in `layout`. t: (B, N) per-token noise levels (the actions' time input).
+        """
+        kinds = {"clean_video": (attn.VIDEO, True), "video": (attn.VIDEO, False),
+                 "clean_tactile": (attn.TACTILE_HISTORY, True),
+                 "tactile": (attn.FUTURE_TACTILE, False), "action": (attn.ACTION, False),
+                 "state": (attn.STATE, False)}
+        parts = []
+        for key, (group, clean) in kinds.items():
+            if inputs.get(key) is None:
+                continue
+            first = int(layout.where(group, clean).nonzero()[0, 0])  # groups are contiguous
+            if key == "action":
+                tokens = self.embed_action(inputs[key], t[:, layout.group == attn.ACTION])
+            elif key == "state":
+                tokens = self.state_embedding(inputs[key])
+            elif group == attn.VIDEO:
+                tokens = self.embed_video(inputs[key])
+            else:
+                tokens = self.embed_tactile(inputs[key])
+            parts.append((first, tokens))
+        x = torch.cat([tokens for _, tokens in sorted(parts, key=lambda p: p[0])], dim=1)
+        if x.shape[1] != len(layout):
+            raise ValueError(f"inputs make {x.shape[1]} tokens, the layout has {len(layout)}")
+        return x
+
+    def velocities(self, x: torch.Tensor, e0: torch.Tensor, layout: attn.TokenLayout) -> dict:
+        """Heads on the noisy tokens of `layout`: video, tactile latents (B, z, F, h, w), action.
+
+        Video goes through Wan's modulated head. The tactile and action heads read the block
+        output directly, as DreamZero's action decoder does; App. B gives both as plain layers.
+        """
+        video = layout.where(attn.VIDEO, False).to(x.device)
+        grid = self.video_grid[0] * self.video_grid[1]
+        out = {"video": unpatchify(self.head.head(self.head.features(x[:, video], e0[:, video])),
+                                   int(video.sum()) // grid, self.video_grid)}
+        if self.cfg.parts.tactile:
+            touch = (layout.group == attn.FUTURE_TACTILE).to(x.device)
+            grid = self.tactile_grid[0] * self.tactile_grid[1]
+            out["tactile"] = unpatchify(self.tactile_head(x[:, touch]), int(touch.sum()) // grid,
+                                        self.tactile_grid)
+        out["action"] = self.action_head(x[:, (layout.group == attn.ACTION).to(x.device)])
+        return out
+
+    def denoise(self, layout, inputs, t, context, angles, mask, caches=None) -> dict:
+        """The one denoiser path of training and sampling: tokens -> blocks -> velocities."""
+        x, e0, _ = self.run_blocks(self.embed_tokens(layout, inputs, t), t, context, angles, mask,
+                                   caches)
+        return self.velocities(x, e0, layout)
 
     def text_context(self, tokens: torch.Tensor) -> torch.Tensor:
         return self.text_embedding(self.text_encoder(tokens))  # (B, L, D)
@@ -672,36 +748,39 @@ class TactileWAM(nn.Module):
         """Additive float mask for `layout`, with the touch bias when the variant has it."""
         full_bias = None
         if bias is not None and self.cfg.parts.touch_bias:
-            full_bias = attn.bias_matrix(layout, bias, self.cfg.latents_per_block)
+            full_bias = attn.bias_matrix(layout, bias, self.cfg.latents_per_block,
+                                         self.cfg.bias_keys)
         return attn.additive_mask(allowed, full_bias)
 
     # ------------------------------------------------------------------ training
 
-    def forward(self, batch: dict, generator: torch.Generator | None = None,
-                noise: dict | None = None) -> tuple:
+    def forward(self, batch: dict, generator=None, noise: dict | None = None) -> tuple:
         """forward(batch) -> (loss, logs), so DDP and FSDP wrappers see the training call."""
         return self.loss(batch, generator, noise)
 
-    def draw_noise(self, batch_size: int, generator: torch.Generator | None = None) -> dict:
+    def draw_noise(self, batch_size: int, generator=None) -> dict:
         """The random draws of one loss call: block noise levels and Gaussian noise (CPU).
 
-        Drawn apart from loss() so that data-parallel ranks can draw the global batch's noise
-        and take their slice, which makes N processes match one.
+        generator: one torch.Generator for every draw, or a dict of streams from
+        noise_streams(), one per draw, so that variants with and without touch draw the same
+        levels and video and action noise. Drawn apart from loss() so that data-parallel ranks
+        can draw the global batch's noise and take their slice, which makes N processes match one.
         """
         cfg = self.cfg
-        idx = torch.randint(0, cfg.train_levels, (batch_size, cfg.blocks), generator=generator)
+        streams = generator if isinstance(generator, dict) else defaultdict(lambda: generator)
         lat = (batch_size, cfg.latent_channels, cfg.blocks * cfg.latents_per_block)
-        noise = {"level": idx,
-                 "video": torch.randn(*lat, *cfg.latent_hw(cfg.image_size), generator=generator),
+        noise = {"level": torch.randint(0, cfg.train_levels, (batch_size, cfg.blocks),
+                                        generator=streams["level"]),
+                 "video": torch.randn(*lat, *cfg.latent_hw(cfg.image_size),
+                                      generator=streams["video"]),
                  "action": torch.randn(batch_size, cfg.actions, cfg.action_dim,
-                                       generator=generator)}
+                                       generator=streams["action"])}
         if cfg.parts.tactile:
             noise["tactile"] = torch.randn(*lat, *cfg.latent_hw(cfg.tactile_size),
-                                           generator=generator)
+                                           generator=streams["tactile"])
         return noise
 
-    def loss(self, batch: dict, generator: torch.Generator | None = None,
-             noise: dict | None = None) -> tuple:
+    def loss(self, batch: dict, generator=None, noise: dict | None = None) -> tuple:
         """Flow-matching losses (Eq. 3, 16) and the proxy loss (Eq. 15) on one batch.
 
         Batch keys (B = batch size, T = cfg.frames = 1 + 4 C L, K = C * actions_per_block):
@@ -713,11 +792,13 @@ class TactileWAM(nn.Module):
           action_mask   bool (B, K, D_a)        valid action elements (padding dims, episode end)
           text_tokens   int64 (B, text_len)     instruction bytes from tokenize(), 0 = padding
         Frames of any size are resized bilinearly to cfg.image_size / cfg.tactile_size.
-        Optional video_latents / tactile_latents (B, z, 1 + C L, h, w) are the frozen VAE's
-        encodings of those frames, precomputed once to skip the encoder at every step.
+        Optional: frame_valid bool (B, T), False for frames past the episode's end (repeats of
+        its last frame): video and tactile latents that hold one, and proxy transitions into
+        one, are left out of the losses. video_latents / tactile_latents (B, z, 1 + C L, h, w)
+        are the frozen VAE's encodings of the frames, precomputed once to skip the encoder.
         noise: the draws from draw_noise() (default: drawn here from `generator`).
-        Returns (loss, logs) with float logs video, tactile, action, proxy (unweighted
-        SmoothL1) and video/block{c}, action/block{c} for c = 1..C.
+        Returns (loss, logs) with float logs loss, video, tactile, action, proxy (unweighted
+        SmoothL1) and {video, tactile, action, proxy}/block{c} for c = 1..C.
         """
         cfg, parts = self.cfg, self.cfg.parts
         b = check_batch(cfg, batch)
@@ -726,6 +807,13 @@ class TactileWAM(nn.Module):
         if zv is None:
             zv, _ = self.encode(batch["video"], cfg.image_size)
         zv = zv.to(dev)
+        frame_valid = batch.get("frame_valid")
+        if frame_valid is None:
+            frame_valid = torch.ones(b, cfg.frames, dtype=torch.bool)
+        frame_valid = frame_valid.to(dev)
+        # A future latent is valid when all 4 frames it encodes are (B, C L).
+        latent_valid = frame_valid[:, 1:].unflatten(1, (c * lpb, 4)).all(-1)
+        latent_valid = latent_valid[:, :, None, None, None]  # as (B, C L, z, h, w)
 
         # One noise level per causal block, shared by its video, tactile and action targets.
         noise = noise or self.draw_noise(b, generator)
@@ -735,12 +823,10 @@ class TactileWAM(nn.Module):
         s_lat = sigma.repeat_interleave(lpb, dim=1)[:, None, :, None, None]  # (B, 1, C L, 1, 1)
         s_act = sigma.repeat_interleave(cfg.actions_per_block, dim=1)[..., None]  # (B, K, 1)
         action = batch["action"].to(dev)
-        xt_v = interpolate(zv[:, :, 1:], eps_v, s_lat)
-        xt_a = interpolate(action, eps_a, s_act)
-        t_block = sigma * cfg.train_levels  # (B, C)
-
         layout, last_clean = self.layout, 1 + (c - 1) * lpb
-        parts_x = [self.embed_video(zv[:, :, :last_clean]), self.embed_video(xt_v)]
+        inputs = {"clean_video": zv[:, :, :last_clean],
+                  "video": interpolate(zv[:, :, 1:], eps_v, s_lat),
+                  "action": interpolate(action, eps_a, s_act), "state": batch["state"].to(dev)}
         bias = None
         if parts.tactile:
             eps_t = noise["tactile"].to(dev)
@@ -750,57 +836,73 @@ class TactileWAM(nn.Module):
                 with torch.no_grad():
                     zt = self.vae.encode(vae_input(tac_unit))
             zt = zt.to(dev)
-            xt_t = interpolate(zt[:, :, 1:], eps_t, s_lat)
-            parts_x += [self.embed_tactile(zt[:, :, :last_clean]), self.embed_tactile(xt_t)]
+            inputs.update(clean_tactile=zt[:, :, :last_clean],
+                          tactile=interpolate(zt[:, :, 1:], eps_t, s_lat))
             bias = self.block_bias(tac_unit, batch["tactile_prev"], c)
-        t_tok = torch.where(layout.conditioning().to(dev), 0.0,
-                            t_block.gather(1, (layout.block.to(dev) - 1).clamp(min=0)
-                                           .expand(b, -1)))  # (B, N)
-        is_action = layout.group == attn.ACTION
-        parts_x += [self.embed_action(xt_a, t_tok[:, is_action]),
-                    self.state_embedding(batch["state"].to(dev))]
-        x = torch.cat(parts_x, dim=1)
+        t_tok = layout.levels(sigma * cfg.train_levels)  # (B, N)
         mask = self.attention_mask(layout, self.allowed, bias)
-        feats, _ = self.run_blocks(x, t_tok, self.text_context(batch["text_tokens"].to(dev)),
-                                   self.angles, mask)
+        v = self.denoise(layout, inputs, t_tok, self.text_context(batch["text_tokens"].to(dev)),
+                         self.angles, mask)
 
-        # Heads on the noisy tokens.
-        n_frames = c * lpb
-        v_video = unpatchify(self.head.head(feats[:, layout.where(attn.VIDEO, False)]),
-                                  n_frames, self.video_grid)
-        v_action = self.action_head(feats[:, is_action])
         logs = {}
-        l_video = self._weighted(v_video, velocity_target(zv[:, :, 1:], eps_v), weight, None,
-                                 "video", logs)
-        l_action = self._weighted(v_action, velocity_target(action, eps_a), weight,
+        l_video = self._weighted(v["video"], velocity_target(zv[:, :, 1:], eps_v), weight,
+                                 latent_valid, "video", logs)
+        l_action = self._weighted(v["action"], velocity_target(action, eps_a), weight,
                                   batch["action_mask"].to(dev), "action", logs)
         total = l_video + l_action
         logs["tactile"] = logs["proxy"] = 0.0
         if parts.tactile:
-            v_touch = unpatchify(self.tactile_head(feats[:, layout.where(
-                attn.FUTURE_TACTILE)]), n_frames, self.tactile_grid)
-            l_touch = self._weighted(v_touch, velocity_target(zt[:, :, 1:], eps_t), weight, None,
-                                     "tactile", logs)
+            l_touch = self._weighted(v["tactile"], velocity_target(zt[:, :, 1:], eps_t), weight,
+                                     latent_valid, "tactile", logs)
             total = total + cfg.lambda_tactile * l_touch
-            # Proxy loss: x0-hat decoded by the frozen decoder, Phi against the ground truth.
             with torch.set_grad_enabled(parts.proxy_loss and torch.is_grad_enabled()):
-                x0_hat = torch.cat([zt[:, :, :1], predict_x0(xt_t, v_touch, s_lat)], dim=2)
-                decoded = (self.vae.decode(x0_hat).transpose(1, 2) + 1) / 2  # (B, T, 3, H, W)
-                l_proxy = proxy.proxy_loss(proxy.transition_proxy(decoded, c),
-                                           proxy.transition_proxy(tac_unit, c), weight=1.0)
+                x0_hat = predict_x0(inputs["tactile"], v["tactile"], s_lat)
+                f_hat = self.predicted_proxy(zt, x0_hat)
+                # Transition k (frame k - 1 -> k) is valid when frame k is (B, C, n).
+                valid = frame_valid[:, 1:].unflatten(1, (c, -1))
+                f_star = proxy.transition_proxy(tac_unit, c)
+                l_proxy = proxy.proxy_loss(f_hat, f_star, weight=1.0, valid=valid)
+            for i in range(c):
+                logs[f"proxy/block{i + 1}"] = proxy.proxy_loss(
+                    f_hat[:, i:i + 1], f_star[:, i:i + 1], 1.0, valid[:, i:i + 1]).item()
             logs["proxy"] = l_proxy.item()
             if parts.proxy_loss:
                 total = total + cfg.lambda_proxy * l_proxy
         logs["loss"] = total.item()
         return total, logs
 
+    def predicted_proxy(self, zt: torch.Tensor, x0_hat: torch.Tensor) -> torch.Tensor:
+        """Eq. 14 / S9: Phi over decoded predicted touch, (B, C, 4 L, 6).
+
+        zt: observed tactile latents (B, z, 1 + C L, h, w); x0_hat: predicted clean future
+        latents (B, z, C L, h, w). With proxy_anchor "observed", block c is decoded after the
+        observed latents of blocks < c, so its first transition starts at the observed anchor
+        I_{u_c} (as teacher forcing conditions block c) and its gradient reaches block c only.
+        "predicted" decodes the whole predicted sequence once: block c's anchor is then block
+        c - 1's prediction. The causal decoder makes frames of block c depend on latents <= c.
+        """
+        cfg, lpb, n = self.cfg, self.cfg.latents_per_block, self.cfg.frames_per_block
+        if cfg.proxy_anchor == "predicted":
+            decoded = self.vae.decode(torch.cat([zt[:, :, :1], x0_hat], dim=2))
+            return proxy.transition_proxy((decoded.transpose(1, 2) + 1) / 2, cfg.blocks)
+        blocks = []
+        for c in range(cfg.blocks):
+            lat = torch.cat([zt[:, :, :1 + c * lpb], x0_hat[:, :, c * lpb:(c + 1) * lpb]], dim=2)
+            frames = (self.vae.decode(lat)[:, :, -(n + 1):].transpose(1, 2) + 1) / 2
+            blocks.append(proxy.phi(frames[:, :-1], frames[:, 1:]))  # (B, n, 6)
+        return torch.stack(blocks, dim=1)
+
     def _weighted(self, pred, target, weight, valid, name, logs):
-        """Timestep-weighted MSE averaged over valid elements, overall and per block."""
+        """Timestep-weighted MSE averaged over valid elements, overall and per block.
+
+        valid: None, or a bool tensor broadcastable to pred (latents: as (B, C L, z, h, w)).
+        """
         c = self.cfg.blocks
-        if pred.ndim == 5:  # latents (B, z, C L, h, w) -> (B, C, elements)
+        if pred.ndim == 5:  # latents (B, z, C L, h, w) -> (B, C L, z, h, w)
             pred, target = pred.transpose(1, 2), target.transpose(1, 2)
-        err = (pred - target).pow(2).reshape(pred.shape[0], c, -1)
-        valid = torch.ones_like(err) if valid is None else valid.reshape(err.shape).float()
+        err = (pred - target).pow(2)
+        valid = torch.ones_like(err) if valid is None else valid.expand_as(err).float()
+        err, valid = err.reshape(err.shape[0], c, -1), valid.reshape(err.shape[0], c, -1)
         weighted = err * weight[:, :, None] * valid
         per_block = weighted.sum((0, 2)) / valid.sum((0, 2)).clamp(min=1)
         for i, v in enumerate(per_block.tolist()):
@@ -814,20 +916,33 @@ class TactileWAM(nn.Module):
 
     # ------------------------------------------------------------------ inference
 
+    def draw_sample_noise(self, batch_size: int, generator=None) -> dict:
+        """Initial noise of one sampled block: video, tactile latents and actions (CPU)."""
+        cfg, lpb = self.cfg, self.cfg.latents_per_block
+        lat = (batch_size, cfg.latent_channels, lpb)
+        noise = {"video": torch.randn(*lat, *cfg.latent_hw(cfg.image_size), generator=generator),
+                 "action": torch.randn(batch_size, cfg.actions_per_block, cfg.action_dim,
+                                       generator=generator)}
+        if cfg.parts.tactile:
+            noise["tactile"] = torch.randn(*lat, *cfg.latent_hw(cfg.tactile_size),
+                                           generator=generator)
+        return noise
+
     @torch.no_grad()
     def sample(self, obs: dict, block: int = 1, steps: int | None = None, use_cache: bool = True,
-               generator: torch.Generator | None = None) -> dict:
+               generator: torch.Generator | None = None, noise: dict | None = None) -> dict:
         """Predict block `block` (1..C) given the clean past; Euler steps on the flow ODE.
 
         obs: video, tactile uint8 (B, 1 + (block - 1) 4 L, 3, H, W), the frames observed so far
         in this window; tactile_prev uint8 (B, 3, Ht, Wt); state float32 (B, D_a) normalised,
         the state at this block's anchor; text_tokens int64 (B, text_len).
         The clean past is encoded once and its keys/values cached for every Euler step
-        (use_cache=False recomputes them, for checking). Returns video and tactile latents
-        (B, z, L, h, w), normalised actions (B, K, D_a) and un-normalised `action`.
+        (use_cache=False recomputes them, for checking). noise: initial noise as from
+        draw_sample_noise() (default: drawn from `generator`). Returns video and tactile latents
+        (B, z, L, h, w), normalised actions (B, K, D_a), un-normalised `action` and the touch
+        bias (B,) of this block (zeros without it).
         """
         cfg, parts, dev = self.cfg, self.cfg.parts, self.device
-        lpb, k_act = cfg.latents_per_block, cfg.actions_per_block
         if not 1 <= block <= cfg.blocks:
             raise ValueError(f"block must be in 1..{cfg.blocks}, got {block=}")
         need = 1 + (block - 1) * cfg.frames_per_block
@@ -843,60 +958,42 @@ class TactileWAM(nn.Module):
         clean = lay.clean & (lay.block < block)
         noisy = ~lay.clean & (lay.block == block)
         order = torch.cat([clean.nonzero()[:, 0], noisy.nonzero()[:, 0]])  # clean first
-        sub = lay.select(order)
-        n_clean = int(clean.sum())
-        allowed = self.allowed[order][:, order]
-        angles = self.angles[order]
+        sub, n_clean = lay.select(order), int(clean.sum())
+        past, now = lay.select(order[:n_clean]), lay.select(order[n_clean:])
+        allowed, angles = self.allowed[order][:, order], self.angles[order]
 
-        clean_x = [self.embed_video(zv)]
-        bias = None
-        vh, vw = cfg.latent_hw(cfg.image_size)
-        th, tw = cfg.latent_hw(cfg.tactile_size)
-        x_v = torch.randn(b, cfg.latent_channels, lpb, vh, vw, generator=generator).to(dev)
-        x_a = torch.randn(b, k_act, cfg.action_dim, generator=generator).to(dev)
-        x_t = None
+        x = {k: v.to(dev) for k, v in (noise or self.draw_sample_noise(b, generator)).items()}
+        clean_in = {"clean_video": zv}
+        bias = torch.zeros(b, cfg.blocks, device=dev)
         if parts.tactile:
             zt, tac_unit = self.encode(obs["tactile"], cfg.tactile_size)
-            clean_x.append(self.embed_tactile(zt))
-            x_t = torch.randn(b, cfg.latent_channels, lpb, th, tw, generator=generator).to(dev)
-            bias = F.pad(self.block_bias(tac_unit, obs["tactile_prev"], block),
-                         (0, cfg.blocks - block))
-        mask = self.attention_mask(sub, allowed, bias)
+            clean_in["clean_tactile"] = zt
+            bias[:, :block] = self.block_bias(tac_unit, obs["tactile_prev"], block)
+        mask = self.attention_mask(sub, allowed, bias if parts.tactile else None)
         context = self.text_context(obs["text_tokens"].to(dev))
-        state = self.state_embedding(obs["state"].to(dev)[:, None])
-        clean_x = torch.cat(clean_x, dim=1)
+        state = obs["state"].to(dev)[:, None]
         zeros = torch.zeros(b, n_clean, device=dev)
         caches = None
         if use_cache:  # clean tokens read only clean tokens, so their k/v never change
-            _, caches = self.run_blocks(clean_x, zeros, context, angles[:n_clean],
-                                        mask[:, :, :n_clean, :n_clean])
+            _, _, caches = self.run_blocks(self.embed_tokens(past, clean_in, zeros), zeros,
+                                           context, angles[:n_clean],
+                                           mask[:, :, :n_clean, :n_clean])
 
         sigmas = self.schedule.inference_sigmas(steps).tolist()
         for s, s_next in zip(sigmas[:-1], sigmas[1:]):
-            t = torch.where(sub.conditioning()[n_clean:].to(dev), 0.0, s * cfg.train_levels)
-            t = t.expand(b, -1)
-            noisy_x = [self.embed_video(x_v)]
-            if parts.tactile:
-                noisy_x.append(self.embed_tactile(x_t))
-            noisy_x += [self.embed_action(x_a, t[:, sub.group[n_clean:] == attn.ACTION]), state]
-            noisy_x = torch.cat(noisy_x, dim=1)
+            level = torch.full((b, cfg.blocks), s * cfg.train_levels, device=dev)
+            noisy_in = {"video": x["video"], "tactile": x.get("tactile"), "action": x["action"],
+                        "state": state}
             if use_cache:
-                feats, _ = self.run_blocks(noisy_x, t, context, angles[n_clean:],
-                                           mask[:, :, n_clean:], caches)
+                v = self.denoise(now, noisy_in, now.levels(level), context, angles[n_clean:],
+                                 mask[:, :, n_clean:], caches)
             else:
-                feats, _ = self.run_blocks(torch.cat([clean_x, noisy_x], 1),
-                                           torch.cat([zeros, t], 1), context, angles, mask)
-                feats = feats[:, n_clean:]
-            g = sub.group[n_clean:]
-            v_v = unpatchify(self.head.head(feats[:, g == attn.VIDEO]), lpb, self.video_grid)
-            x_v = euler_step(x_v, v_v, s, s_next)
-            if parts.tactile:
-                v_t = unpatchify(self.tactile_head(feats[:, g == attn.FUTURE_TACTILE]), lpb,
-                                      self.tactile_grid)
-                x_t = euler_step(x_t, v_t, s, s_next)
-            x_a = euler_step(x_a, self.action_head(feats[:, g == attn.ACTION]), s, s_next)
-        return {"video": x_v, "tactile": x_t, "action_normalized": x_a,
-                "action": unnormalize(x_a, self.action_q01, self.action_q99)}
+                v = self.denoise(sub, {**clean_in, **noisy_in}, sub.levels(level), context,
+                                 angles, mask)
+            x = {k: euler_step(x[k], v[k], s, s_next) for k in x}
+        return {"video": x["video"], "tactile": x.get("tactile"),
+                "action_normalized": x["action"], "bias": bias[:, block - 1],
+                "action": unnormalize(x["action"], self.action_q01, self.action_q99)}
 
     def set_normalization(self, stats: dict):
         """stats: {'action_q01', 'action_q99', 'state_q01', 'state_q99'} arrays of D_a values."""

@@ -120,7 +120,7 @@ def test_proxy_loss_is_weighted_smooth_l1():
 # Two blocks, one latent frame per block, one token per frame, one action per block:
 # clean video f0 f1 | noisy video f1 f2 | clean touch f0 f1 | noisy touch f1 f2 | a1 a2 | s1 s2
 NAMES = ["cv0", "cv1", "nv1", "nv2", "ct0", "ct1", "nt1", "nt2", "a1", "a2", "s1", "s2"]
-READS_VIDEOCLEAN = {
+READS_CLOSED = {
     "cv0": "cv0", "cv1": "cv0 cv1",
     "ct0": "cv0 ct0", "ct1": "cv0 cv1 ct0 ct1",
     "nv1": "cv0 nv1 s1", "nv2": "cv0 cv1 nv2 s2",
@@ -128,8 +128,10 @@ READS_VIDEOCLEAN = {
     "a1": "cv0 ct0 nv1 nt1 a1 s1", "a2": "cv0 cv1 ct0 ct1 nv2 nt2 a2 s2",
     "s1": "s1", "s2": "s2",
 }
-# Without VideoClean, video also reads the touch (and action) the block-causal rule admits.
-READS_NAIVE = {**READS_VIDEOCLEAN, "cv0": "cv0 ct0", "cv1": "cv0 cv1 ct0 ct1",
+# Eq. 10 as written: no video query reads a tactile key, noisy video still reads its action.
+READS_LITERAL = {**READS_CLOSED, "nv1": "cv0 nv1 a1 s1", "nv2": "cv0 cv1 nv2 a2 s2"}
+# Without VideoClean, video also reads the touch the block-causal rule admits.
+READS_NAIVE = {**READS_CLOSED, "cv0": "cv0 ct0", "cv1": "cv0 cv1 ct0 ct1",
                "nv1": "cv0 ct0 nv1 nt1 a1 s1", "nv2": "cv0 cv1 ct0 ct1 nv2 nt2 a2 s2"}
 
 
@@ -137,9 +139,11 @@ def _small_layout():
     return attn.token_layout(2, 1, 1, 1, 1)
 
 
-@pytest.mark.parametrize("videoclean, table", [(True, READS_VIDEOCLEAN), (False, READS_NAIVE)])
-def test_mask_matches_the_teacher_forcing_table(videoclean, table):
-    allowed = attn.build_mask(_small_layout(), videoclean)
+@pytest.mark.parametrize("videoclean, rule, table", [
+    (True, "literal", READS_LITERAL), (True, "closed", READS_CLOSED),
+    (False, "literal", READS_NAIVE), (False, "closed", READS_NAIVE)])
+def test_mask_matches_the_teacher_forcing_table(videoclean, rule, table):
+    allowed = attn.build_mask(_small_layout(), videoclean, rule)
     for i, q in enumerate(NAMES):
         got = {NAMES[j] for j in range(len(NAMES)) if allowed[i, j]}
         assert got == set(table[q].split()), q
@@ -153,6 +157,8 @@ def test_mask_properties_on_the_full_layout():
     bq, bk = lay.block[:, None], lay.block[None, :]
     noisy_q = ~lay.clean[:, None]
     assert not (allowed & (bk > bq)).any()  # nothing sees the future
+    # A noisy query never reads its own block's clean copy (it would see its own answer).
+    assert not (allowed & noisy_q & lay.clean[None] & (bk >= bq)).any()
     assert not (allowed & noisy_q & ~lay.clean[None] & (bk != bq)).any()  # other noisy blocks
     assert not (allowed & lay.clean[:, None] & ~lay.clean[None]).any()  # clean reads clean only
     video_q = (lay.group == attn.VIDEO)[:, None]
@@ -167,22 +173,29 @@ def test_mask_properties_on_the_full_layout():
 def test_bias_touches_only_action_to_touch_of_the_same_block():
     lay = attn.token_layout(3, 2, 2, 3, 4)
     b = torch.tensor([[0.5, 1.0, 1.5]])
-    bias = attn.bias_matrix(lay, b, latents_per_block=2)[0]
+    bias = attn.bias_matrix(lay, b, latents_per_block=2)[0]  # Eq. 13: keys="future"
     rows, cols = bias.nonzero(as_tuple=True)
     assert (lay.group[rows] == attn.ACTION).all()
-    assert ((lay.group[cols] == attn.FUTURE_TACTILE) | (lay.group[cols] == attn.TACTILE_HISTORY)
-            ).all()
-    for r, c in zip(rows.tolist(), cols.tolist()):
-        i = lay.block[r].item()
-        assert bias[r, c] == b[0, i - 1]
-        if lay.group[c] == attn.FUTURE_TACTILE:
-            assert lay.block[c] == i
-        else:  # the clean touch at the anchor u_i: the newest clean latent it may read
-            assert lay.frame[c] == (i - 1) * 2
-    allowed = attn.build_mask(lay, videoclean=True)
-    assert allowed[rows, cols].all()  # the bias only strengthens admitted connections
-    # Every action query of block i gets it on all 2 * 3 touch tokens of its block's time.
-    assert len(rows) == 3 * 4 * (2 * 3 + 3)
+    assert (lay.group[cols] == attn.FUTURE_TACTILE).all()
+    assert (lay.block[cols] == lay.block[rows]).all()  # the same block, nothing else
+    assert (bias[rows, cols] == b[0, lay.block[rows] - 1]).all()
+    assert attn.build_mask(lay, videoclean=True)[rows, cols].all()  # admitted links only
+    # Every action query of block i gets b_i on all 2 latents x 3 touch tokens of block i.
+    assert len(rows) == 3 * 4 * (2 * 3)
+
+
+def test_bias_on_the_anchor_is_an_option():
+    lay = attn.token_layout(3, 2, 2, 3, 4)
+    b = torch.tensor([[0.5, 1.0, 1.5]])
+    bias = attn.bias_matrix(lay, b, 2, keys="future+anchor")[0]
+    future = attn.bias_matrix(lay, b, 2, keys="future")[0]
+    rows, cols = (bias - future).nonzero(as_tuple=True)
+    assert (lay.group[cols] == attn.TACTILE_HISTORY).all()
+    # The clean touch at the anchor u_i = (i - 1) L, the newest clean latent block i may read.
+    assert (lay.frame[cols] == (lay.block[rows] - 1) * 2).all()
+    assert len(rows) == 3 * 4 * 3
+    with pytest.raises(ValueError, match="bias keys"):
+        attn.bias_matrix(lay, b, 2, keys="all")
 
 
 def test_flex_attention_matches_sdpa():
@@ -282,11 +295,18 @@ def test_flow_matching_formulas():
     torch.testing.assert_close(x, x0)
 
 
-def test_schedule_weights_have_unit_mean():
+def test_schedule_weights_are_dreamzeros():
     sched = FlowSchedule(1000, 5.0)
     assert len(sched.sigmas) == 1000
-    assert sched.weights.mean().item() == pytest.approx(1.0, abs=1e-6)
     assert sched.sigmas.max() == 1.0 and sched.sigmas.min() > 0
+    # FlowMatchScheduler(shift=5, sigma_min=0, extra_one_step=True), 1000 training steps.
+    s = np.linspace(1, 0, 1001)[:-1]
+    sigma = 5 * s / (1 + 4 * s)
+    y = np.exp(-2 * ((1000 * sigma - 500) / 1000) ** 2)
+    w = (y - y.min()) * (1000 / (y - y.min()).sum())
+    np.testing.assert_allclose(sched.weights.numpy(), w, rtol=1e-5, atol=1e-6)
+    assert sched.weights.mean().item() == pytest.approx(1.0, abs=1e-6)
+    assert sched.weights[0] == 0 and 2.07 < sched.weights.max() < 2.09  # sigma = 1 gets none
 
 
 def test_normalization_round_trip_and_zero_range():
@@ -322,7 +342,7 @@ def test_full_preset_on_meta():
 
 def test_tiny_preset_parameter_count():
     model = TactileWAM(Config.preset("tiny"))
-    assert 1.0e6 < count_parameters(model) < 2.0e6  # PRESETS comment
+    assert round(count_parameters(model) / 1e6, 2) == 1.36  # PRESETS comment
 
 
 def test_config_errors_name_the_field():
@@ -353,8 +373,9 @@ def test_example_batch_is_valid_and_gives_every_log(variant):
     torch.manual_seed(0)
     loss, logs = TactileWAM(cfg).loss(batch)
     assert torch.isfinite(loss)
-    for key in ["video", "tactile", "action", "proxy", "video/block1", "video/block2",
-                "action/block1", "action/block2"]:
+    for key in ["loss", "video", "tactile", "action", "proxy"] + [
+            f"{name}/block{c}" for name in ("video", "tactile", "action", "proxy") for c in (1, 2)
+            if VARIANTS[variant].tactile or name in ("video", "action")]:
         assert isinstance(logs[key], float), key
 
 
@@ -394,15 +415,29 @@ def _replace_touch(batch):
     return {**batch, "tactile": other["tactile"], "tactile_prev": other["tactile_prev"]}
 
 
-@pytest.mark.parametrize("variant", ["videoclean", "full"])
-def test_videoclean_makes_video_independent_of_touch(variant):
+def _perturb(model, scale=0.1, seed=0):
+    """Random weights everywhere, the zero-initialised gates and heads included."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            if p.requires_grad:
+                p.add_(scale * torch.randn(p.shape, generator=g))
+    model.vae.freeze()
+    return model
+
+
+@pytest.mark.parametrize("variant, rule, depth, invariant", [
+    ("videoclean", "closed", 4, True), ("full", "closed", 4, True),
+    ("full", "literal", 1, True),  # action keys carry no touch before the first layer
+    ("videoclean", "literal", 2, False), ("full", "literal", 2, False)])  # via action keys
+def test_videoclean_rules_and_touch_in_video(variant, rule, depth, invariant):
     torch.manual_seed(1)
-    model = TactileWAM(Config.preset("tiny", variant=variant))
-    _train_a_little(model)
+    model = _perturb(TactileWAM(Config.preset("tiny", variant=variant, videoclean_rule=rule,
+                                              depth=depth)))
     batch = example_batch(model.cfg)
     a, b = _losses(model, batch), _losses(model, _replace_touch(batch))
-    assert a["video"] == b["video"]
-    assert a["video/block1"] == b["video/block1"] and a["video/block2"] == b["video/block2"]
+    for key in ("video", "video/block1", "video/block2"):
+        assert (a[key] == b[key]) == invariant, key
     assert a["action"] != b["action"]
 
 
@@ -487,16 +522,17 @@ def test_tiny_model_overfits_one_batch():
     model = TactileWAM(cfg)
     model.vae.freeze()
     batch = example_batch(cfg, batch_size=2)
+    noise = model.draw_noise(2, torch.Generator().manual_seed(0))  # one batch, one noise draw
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-3)
-    gen = torch.Generator().manual_seed(0)
-    history = []
+    first = model.loss(batch, noise=noise)[1]
     for _ in range(150):
-        loss, _ = model.loss(batch, generator=gen)
+        loss, _ = model.loss(batch, noise=noise)
         opt.zero_grad()
         loss.backward()
         opt.step()
-        history.append(loss.item())
-    assert np.mean(history[-15:]) < 0.5 * np.mean(history[:15])
+    last = model.loss(batch, noise=noise)[1]
+    for key in ("video", "tactile", "action"):  # memorised: each term falls tenfold
+        assert last[key] < 0.1 * first[key], key
 
 
 def test_presets_table_is_documented():
