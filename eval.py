@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from tactile_wam import normalize, tokenize
+from tactile_wam import RUN_DIR, load_checkpoint, model_from_checkpoint, normalize, tokenize
 
 EVAL_SEED_BASE = 7_000_000  # trial i resets with seed EVAL_SEED_BASE + i; demos never use these
 VALIDATION_SEED_BASE = 8_000_000  # for choices such as EMA or raw weights, never the eval seeds
@@ -38,10 +38,8 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple:
 
 def newest_checkpoint(task: str) -> str | None:
     """The most recently written runs/*/ckpt.pt that was trained on `task`."""
-    import train
-
     found = []
-    for path in glob.glob(os.path.join(train.RUN_DIR, "*", "ckpt.pt")):
+    for path in glob.glob(os.path.join(RUN_DIR, "*", "ckpt.pt")):
         cfg_path = os.path.join(os.path.dirname(path), "config.json")
         try:
             with open(cfg_path) as f:
@@ -59,10 +57,12 @@ def chw(img: np.ndarray) -> torch.Tensor:
 
 
 class WAMPolicy:
-    """Closed-loop Tactile-WAM policy: predict a block, execute its chunk, replan.
+    """Closed-loop Tactile-WAM policy: predict a block, execute a prefix of its chunk, replan.
 
-    Within a window of C blocks the frames observed since its start are the clean past; after
-    C blocks (or a prefix execution) a new window starts at the current frame.
+    Each plan conditions on a window that ends at the current frame and holds as much clean
+    past as training windows give: up to C - 1 blocks of 4 L frames, one frame every `stride`
+    control steps (paper Sec. 5; ManiFeel executes 8 of 24 actions, then replans). Training
+    windows start at every step, so each such context is one the model was trained on.
     """
 
     def __init__(self, model, instruction: str, execute: int | None = None,
@@ -70,15 +70,20 @@ class WAMPolicy:
         cfg = model.cfg
         self.model, self.cfg = model, cfg
         self.k = cfg.actions_per_block
-        self.execute = min(execute or self.k, self.k)
+        self.execute = execute or cfg.execute
+        if not 1 <= self.execute <= self.k:
+            raise ValueError(f"execute must be in 1..{self.k} (actions per chunk), "
+                             f"got {self.execute}")
         self.stride = max(1, cfg.actions_per_block // cfg.frames_per_block)
+        self.span = self.stride * cfg.frames_per_block  # control steps per block
         self.steps, self.use_cache, self.decode = steps, use_cache, decode
         self.text = tokenize([instruction], cfg.text_len)
 
     def reset(self, seed: int):
-        self.obs, self.queue, self.start = [], [], 0
+        self.obs, self.queue, self.planned_at = [], [], 0
         self.generator = torch.Generator().manual_seed(seed)
         self.predicted = None  # decoded (rgb, tactile) frames of the current block, for videos
+        self.bias = 0.0  # the touch bias b of the current block
 
     def __call__(self, obs: dict) -> np.ndarray:
         self.obs.append(obs)
@@ -86,16 +91,15 @@ class WAMPolicy:
             self.plan()
         return self.queue.pop(0)
 
-    def plan(self):
+    def context(self) -> tuple:
+        """(block, model inputs) for a window that ends at the newest observation."""
         cfg, now = self.cfg, len(self.obs) - 1
-        done = now - self.start  # control steps since the window started
-        block = done // self.k + 1
-        if done % self.k or block > cfg.blocks:
-            self.start, block = now, 1
-        window = self.obs[self.start : now + 1 : self.stride]
-        prev = self.obs[max(self.start - self.stride * cfg.frames_per_block, 0)]
+        past = min(cfg.blocks - 1, now // self.span)  # whole blocks of clean past
+        start = now - past * self.span
+        window = self.obs[start : now + 1 : self.stride]
+        prev = self.obs[max(start - self.span, 0)]
         m = self.model
-        ctx = {
+        return past + 1, {
             "video": torch.cat([chw(o["rgb"]) for o in window], dim=1),
             "tactile": torch.cat([chw(o["tactile"]) for o in window], dim=1),
             "tactile_prev": chw(prev["tactile"])[:, 0],
@@ -103,10 +107,14 @@ class WAMPolicy:
                                m.state_q01, m.state_q99),
             "text_tokens": self.text,
         }
-        out = m.sample(ctx, block, steps=self.steps, use_cache=self.use_cache,
-                       generator=self.generator)
+
+    def plan(self):
+        block, ctx = self.context()
+        out = self.model.sample(ctx, block, steps=self.steps, use_cache=self.use_cache,
+                                generator=self.generator)
         actions = out["action"][0, : self.execute, :7].clamp(-1, 1).numpy()
         self.queue = list(actions.astype(np.float32))
+        self.planned_at, self.bias = len(self.obs) - 1, float(out["bias"][0])
         if self.decode:
             self.predicted = self._decode(ctx, out)
 
@@ -179,7 +187,7 @@ def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execu
                     h, w = tile(obs, wam.predicted if wam else None, 0).shape[:2]
                     writer = cv2.VideoWriter(video_path, cv2.VideoWriter_fourcc(*"mp4v"),
                                              env.control_hz, (w, h))
-                since = (len(wam.obs) - 1 - wam.start) % wam.k if wam else 0
+                since = len(wam.obs) - 1 - wam.planned_at if wam else 0
                 writer.write(tile(obs, wam.predicted if wam else None, since))
             obs, _, terminated, truncated, info = env.step(a)
             done, t = terminated or truncated, t + 1
@@ -197,7 +205,8 @@ def main(argv=None):
     p.add_argument("--ckpt", help="default: the newest runs/*/ckpt.pt trained on --task")
     p.add_argument("--trials", type=int, default=50)
     p.add_argument("--dim", action="store_true", help="dim light and camera noise")
-    p.add_argument("--execute", type=int, help="actions executed per chunk (default: all)")
+    p.add_argument("--execute", type=int,
+                   help="actions executed per chunk before replanning (default: the preset's)")
     p.add_argument("--steps", type=int, help="Euler steps per block (default: the preset's)")
     p.add_argument("--weights", default="raw", choices=["raw", "ema"],
                    help="raw weights or their EMA; raw won on the validation seeds (README)")
@@ -209,19 +218,17 @@ def main(argv=None):
     # A policy call is a batch of one: overhead-bound, and more threads only contend.
     torch.set_num_threads(1)
 
-    import train
-
-    model, out_dir, size, name = None, train.RUN_DIR, (32, 64), args.policy
+    model, out_dir, size, name = None, RUN_DIR, (32, 64), args.policy
     seed_base = VALIDATION_SEED_BASE if args.validation else EVAL_SEED_BASE
     if args.policy == "model":
         ckpt_path = args.ckpt or newest_checkpoint(args.task)
         if ckpt_path is None or not os.path.exists(ckpt_path):
-            print(f"no checkpoint trained on {args.task!r} under {train.RUN_DIR}/: run\n"
+            print(f"no checkpoint trained on {args.task!r} under {RUN_DIR}/: run\n"
                   f"    python train.py --tiny --tasks {args.task}\n"
                   f"or pass --ckpt PATH (or --policy expert|random)", file=sys.stderr)
             return 1
-        ckpt = train.load_checkpoint(ckpt_path)
-        model = train.model_from_checkpoint(ckpt, args.weights)
+        ckpt = load_checkpoint(ckpt_path)
+        model = model_from_checkpoint(ckpt, args.weights)
         overlap = set(ckpt.get("train_seeds", [])) & {seed_base + i for i in range(args.trials)}
         if overlap:
             raise ValueError(f"evaluation seeds {sorted(overlap)} were used for training")
@@ -229,7 +236,8 @@ def main(argv=None):
         name = f"{args.weights}"
         print(f"checkpoint {ckpt_path} (step {ckpt['step']}, variant {model.cfg.variant}, "
               f"{args.weights} weights)")
-    suffix = f"{args.task}-{name}{'-dim' if args.dim else ''}{'-val' if args.validation else ''}"
+    suffix = (f"{args.task}-{name}{'-dim' if args.dim else ''}"
+              f"{f'-x{args.execute}' if args.execute else ''}{'-val' if args.validation else ''}")
     video = None if args.no_video else os.path.join(out_dir, f"rollout-{suffix}.mp4")
     os.makedirs(out_dir, exist_ok=True)
     results = run_trials(args.task, args.policy, args.trials, args.dim, model, args.execute,
@@ -240,7 +248,9 @@ def main(argv=None):
     print(line)
     out = args.out or os.path.join(out_dir, f"eval-{suffix}.json")
     with open(out, "w") as f:
+        execute = (args.execute or model.cfg.execute) if model else None
         json.dump({"task": args.task, "policy": args.policy, "dim": args.dim, "summary": line,
+                   "execute": execute, "validation": args.validation,
                    "successes": k, "trials": n, "ckpt": args.ckpt, "results": results}, f,
                   indent=1)
     print(f"wrote {out}" + (f" and {video}" if video else ""))

@@ -6,7 +6,7 @@ data; x_s = (1 - s) x0 + s eps and the model predicts the velocity v = eps - x0 
 
 import math
 from collections import defaultdict
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn as nn
@@ -1005,3 +1005,97 @@ def count_parameters(model: nn.Module, backbone_only: bool = False) -> int:
     """Parameters of the model (backbone_only: the Wan2.2 part, 4,999,787,712 in `full`)."""
     return sum(p.numel() for name, p in model.named_parameters()
                if not backbone_only or name.split(".")[0] in WAN_BACKBONE)
+
+
+# ----------------------------------------------------------------------------- loading
+
+RUN_DIR = "runs"  # train.py writes runs/<name>/ckpt.pt; eval.py finds checkpoints here
+NOISE_STREAMS = ("index", "level", "video", "tactile", "action")
+
+
+def noise_streams(seed: int) -> dict:
+    """One generator per random draw of training: batch indices, noise levels, each noise.
+
+    Separate streams make variants with and without touch, trained with one seed, see the same
+    samples in the same order with the same levels and video and action noise (paired
+    ablations); a single generator would shift every draw after the first tactile noise.
+    """
+    return {name: torch.Generator().manual_seed(seed * len(NOISE_STREAMS) + i)
+            for i, name in enumerate(NOISE_STREAMS)}
+
+
+def load_checkpoint(path: str, cfg: Config | None = None) -> dict:
+    """Load a checkpoint, with a clear error for a truncated file or a mismatched config."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise
+    except Exception as err:
+        raise ValueError(f"checkpoint {path} is truncated or corrupt ({type(err).__name__}: "
+                         f"{err}); delete it or train again") from err
+    if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
+        raise ValueError(f"checkpoint {path} has no model/config entries: not a Tactile-WAM run")
+    if cfg is not None:
+        diff = {k: (v, cfg.to_dict().get(k)) for k, v in ckpt["config"].items()
+                if cfg.to_dict().get(k) != v and k != "grad_checkpoint"}
+        if diff:
+            lines = ", ".join(f"{k}: checkpoint {a!r} vs requested {b!r}" for k, (a, b) in
+                              diff.items())
+            raise ValueError(f"checkpoint {path} does not match the config ({lines})")
+    return ckpt
+
+
+def model_from_checkpoint(ckpt: dict, weights: str = "ema") -> TactileWAM:
+    """Rebuild the model of a checkpoint; weights 'ema' or 'raw'."""
+    cfg_dict = dict(ckpt["config"])
+    for key in ("image_size", "tactile_size"):
+        cfg_dict[key] = tuple(cfg_dict[key])
+    model = TactileWAM(Config(**cfg_dict))
+    model.load_state_dict(ckpt["model"])
+    if weights == "ema":
+        model.load_state_dict(ckpt["ema"], strict=False)
+    model.vae.freeze()
+    return model.eval()
+
+
+def read_state_dict(path: str) -> dict:
+    """A state dict from a .pt / .pth / .bin file, a .safetensors file or a folder of shards."""
+    import glob
+    import os
+
+    if os.path.isdir(path):
+        shards = sorted(glob.glob(os.path.join(path, "*.safetensors"))) or sorted(
+            glob.glob(os.path.join(path, "*.pt")) + glob.glob(os.path.join(path, "*.bin")))
+        if not shards:
+            raise ValueError(f"{path} holds no *.safetensors, *.pt or *.bin state dict shards")
+        return {k: v for shard in shards for k, v in read_state_dict(shard).items()}
+    if path.endswith(".safetensors"):
+        try:
+            from safetensors.torch import load_file
+        except ImportError as err:
+            raise ValueError(f"reading {path} needs the safetensors package "
+                             f"(pip install safetensors), or convert it to a .pt file") from err
+        return load_file(path)
+    sd = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
+        raise ValueError(f"{path} is not a state dict of tensors")
+    return sd
+
+
+def load_wan_backbone(model: TactileWAM, state_dict: dict) -> tuple:
+    """Load a Wan2.2-TI2V-5B `WanModel` state dict into the backbone (our names are Wan's).
+
+    The new modules (touch, action and state tokenisers and heads) keep their initialisation.
+    Returns (missing, unexpected): backbone keys the file lacks, and its keys we do not use.
+    A shape mismatch raises, naming every mismatched key.
+    """
+    own = {k: v for k, v in model.state_dict().items() if k.split(".")[0] in WAN_BACKBONE}
+    missing = sorted(set(own) - set(state_dict))
+    unexpected = sorted(set(state_dict) - set(own))
+    bad = [f"{k}: file {tuple(state_dict[k].shape)} vs model {tuple(v.shape)}"
+           for k, v in own.items() if k in state_dict and state_dict[k].shape != v.shape]
+    if bad:
+        raise ValueError("the backbone's shapes do not match the state dict: " + "; ".join(bad))
+    model.load_state_dict({k: state_dict[k] for k in own if k in state_dict}, strict=False,
+                          assign=next(iter(own.values())).is_meta)
+    return missing, unexpected

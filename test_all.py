@@ -1,6 +1,7 @@
 """Tests: exact properties of the paper's formulas, masks and invariances, on the CPU in seconds."""
 
 import json
+import math
 import os
 
 import numpy as np
@@ -516,6 +517,140 @@ def test_sample_returns_unnormalised_actions():
     torch.testing.assert_close(out["action"], (out["action_normalized"] + 1) * 2)
 
 
+def _fixed_noise(model, seed=0, batch_size=2):
+    return model.draw_noise(batch_size, torch.Generator().manual_seed(seed))
+
+
+def test_proxy_weight_is_applied_exactly_once():
+    cfg = Config.preset("tiny", lambda_tactile=0.7, lambda_proxy=3.0)
+    model = _perturb(TactileWAM(cfg))
+    loss, logs = model.loss(example_batch(cfg), noise=_fixed_noise(model))
+    expected = logs["video"] + logs["action"] + 0.7 * logs["tactile"] + 3.0 * logs["proxy"]
+    assert loss.item() == pytest.approx(expected, rel=1e-6)
+    assert logs["proxy"] > 1e-4  # large enough that a second 0.05 factor would show
+    off = TactileWAM(Config.preset("tiny", variant="videoclean", lambda_proxy=3.0))
+    off.load_state_dict(model.state_dict(), strict=False)
+    loss, logs = off.loss(example_batch(cfg), noise=_fixed_noise(model))
+    assert loss.item() == pytest.approx(logs["video"] + logs["action"] + logs["tactile"],
+                                        rel=1e-6)
+
+
+def test_frames_past_the_episode_end_are_not_trained():
+    cfg = Config.preset("tiny")
+    model = _perturb(TactileWAM(cfg))
+    batch = example_batch(cfg)
+    end = 1 + (cfg.blocks - 1) * cfg.frames_per_block  # block C lies past the end
+    batch["frame_valid"] = torch.arange(cfg.frames)[None].expand(2, -1) < end
+    batch["action_mask"][:, (cfg.blocks - 1) * cfg.actions_per_block:] = False
+    changed = dict(batch)
+    for key in ("video", "tactile"):
+        changed[key] = batch[key].clone()
+        changed[key][:, end:] = 255 - changed[key][:, end:]
+    a = model.loss(batch, noise=_fixed_noise(model))[1]
+    b = model.loss(changed, noise=_fixed_noise(model))[1]
+    for key in ("video", "tactile", "proxy", "action", "loss"):
+        assert a[key] == b[key], key
+    c = model.loss({k: v for k, v in changed.items() if k != "frame_valid"},
+                   noise=_fixed_noise(model))[1]
+    assert c["video"] != a["video"] and c["tactile"] != a["tactile"]
+
+
+def test_tactile_and_action_heads_read_the_block_output():
+    cfg = Config.preset("tiny")
+    model = _perturb(TactileWAM(cfg))
+    batch = example_batch(cfg)
+    a = model.loss(batch, noise=_fixed_noise(model))[1]
+    with torch.no_grad():
+        model.head.modulation.add_(1.0)  # Wan's video-head modulation only
+    b = model.loss(batch, noise=_fixed_noise(model))[1]
+    assert a["video"] != b["video"]
+    assert a["tactile"] == b["tactile"] and a["action"] == b["action"]
+
+
+def test_state_tokens_take_their_blocks_action_level():
+    lay = attn.token_layout(3, 2, 2, 3, 4)
+    level = torch.tensor([[100.0, 500.0, 900.0]])
+    t = lay.levels(level)[0]
+    for group in (attn.STATE, attn.ACTION, attn.FUTURE_TACTILE):
+        hit = lay.group == group
+        assert (t[hit] == level[0, lay.block[hit] - 1]).all()
+    assert (t[lay.clean] == 0).all()
+    state = lay.group == attn.STATE
+    assert (t[state] == t[(lay.group == attn.ACTION) & (lay.frame % 4 == 0)]).all()
+
+
+@pytest.mark.parametrize("anchor, independent", [("observed", True), ("predicted", False)])
+def test_proxy_anchor_of_block_two(anchor, independent):
+    cfg = Config.preset("tiny", proxy_anchor=anchor)
+    model = _perturb(TactileWAM(cfg))
+    batch, noise = example_batch(cfg), _fixed_noise(model)
+    changed = {**noise, "tactile": noise["tactile"].clone()}
+    changed["tactile"][:, :, :cfg.latents_per_block] *= -1  # block 1's tactile noise only
+    a, b = model.loss(batch, noise=noise)[1], model.loss(batch, noise=changed)[1]
+    assert a["proxy/block1"] != b["proxy/block1"]
+    assert (a["proxy/block2"] == b["proxy/block2"]) == independent
+
+
+def test_sample_velocity_equals_the_training_forward():
+    cfg = Config.preset("tiny")
+    model = _perturb(TactileWAM(cfg)).eval()
+    batch = example_batch(cfg)
+    noise = _fixed_noise(model)
+    noise["level"][:] = 0  # sigma = 1: x_s is the noise itself, as at the first Euler step
+    captured = {}
+    original = model.velocities
+
+    def spy(x, e0, layout):
+        out = original(x, e0, layout)
+        captured.setdefault("train", out)
+        return out
+
+    model.velocities = spy
+    with torch.no_grad():
+        model.loss(batch, noise=noise)
+    model.velocities = original
+    lpb, k = cfg.latents_per_block, cfg.actions_per_block
+    obs = {"video": batch["video"][:, :1], "tactile": batch["tactile"][:, :1],
+           "tactile_prev": batch["tactile_prev"], "state": batch["state"][:, 0],
+           "text_tokens": batch["text_tokens"]}
+    start = {"video": noise["video"][:, :, :lpb], "tactile": noise["tactile"][:, :, :lpb],
+             "action": noise["action"][:, :k]}
+    out = model.sample(obs, 1, steps=1, noise=start)  # one Euler step: x = eps - v
+    train = captured["train"]
+    torch.testing.assert_close(start["action"] - out["action_normalized"],
+                               train["action"][:, :k], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(start["video"] - out["video"], train["video"][:, :, :lpb],
+                               atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(start["tactile"] - out["tactile"],
+                               train["tactile"][:, :, :lpb], atol=1e-5, rtol=1e-5)
+
+
+def test_touch_bias_reaches_the_attention_logits(monkeypatch):
+    cfg = Config.preset("tiny")
+    model = _perturb(TactileWAM(cfg))
+    batch = example_batch(cfg)
+    masks = []
+    real = attn.attend
+    monkeypatch.setattr(attn, "attend", lambda q, k, v, mask, backend="sdpa": (
+        masks.append(mask), real(q, k, v, mask, backend))[1])
+    model.loss(batch, noise=_fixed_noise(model))
+    assert len(masks) == cfg.depth
+    b = model.block_bias(model.encode(batch["tactile"], cfg.tactile_size)[1],
+                         batch["tactile_prev"], cfg.blocks)
+    assert (b > 0).any()
+    lay, mask = model.layout, masks[0][:, 0]  # (B, N, N)
+    for c in range(1, cfg.blocks + 1):
+        q = (lay.group == attn.ACTION) & (lay.block == c)
+        k = (lay.group == attn.FUTURE_TACTILE) & (lay.block == c)
+        block = mask[:, q][:, :, k]
+        assert torch.equal(block, b[:, c - 1, None, None].expand_as(block))
+    plain = TactileWAM(Config.preset("tiny", variant="videoclean"))
+    plain.load_state_dict(model.state_dict(), strict=False)
+    masks.clear()
+    plain.loss(batch, noise=_fixed_noise(model))
+    assert set(masks[0].unique().tolist()) == {0.0, float("-inf")}
+
+
 def test_tiny_model_overfits_one_batch():
     torch.manual_seed(0)
     cfg = Config.preset("tiny")
@@ -748,6 +883,117 @@ def test_eval_without_checkpoint_says_what_to_run(workdir, capsys):
 
     assert evaluate.main(["--task", "peg"]) == 1
     assert "python train.py --tiny --tasks peg" in capsys.readouterr().err
+
+
+def test_paired_ablations_draw_the_same_batches_and_noise():
+    import train
+
+    from tactile_wam import noise_streams
+
+    draws = {}
+    for variant in ("rgb", "full"):
+        model, streams = TactileWAM(Config.preset("tiny", variant=variant)), noise_streams(42)
+        draws[variant] = [train.draw_step(streams, model, 1000, 8) for _ in range(4)]
+    for (idx_rgb, n_rgb), (idx_full, n_full) in zip(draws["rgb"], draws["full"]):
+        assert idx_rgb == idx_full
+        for key in ("level", "video", "action"):
+            assert torch.equal(n_rgb[key], n_full[key]), key
+        assert "tactile" in n_full and "tactile" not in n_rgb
+
+
+def test_full_preset_refuses_a_random_vae(capsys):
+    import train
+
+    with pytest.raises(SystemExit):
+        train.parse_args(["--full"])
+    err = capsys.readouterr().err
+    assert "--vae PATH" in err and "--vae-steps N" in err
+    assert train.parse_args(["--full", "--vae-steps", "10"]).batch_size == 8  # App. B
+
+
+def _wan_ti2v_5b_shapes() -> dict:
+    """Wan2.2-TI2V-5B's WanModel state dict, key -> shape, written out from its config."""
+    d, f, z, t = 3072, 14336, 48, 4096
+    shapes = {"patch_embedding.weight": (d, z, 1, 2, 2), "patch_embedding.bias": (d,),
+              "text_embedding.0.weight": (d, t), "text_embedding.0.bias": (d,),
+              "text_embedding.2.weight": (d, d), "text_embedding.2.bias": (d,),
+              "time_embedding.0.weight": (d, 256), "time_embedding.0.bias": (d,),
+              "time_embedding.2.weight": (d, d), "time_embedding.2.bias": (d,),
+              "time_projection.1.weight": (6 * d, d), "time_projection.1.bias": (6 * d,),
+              "head.modulation": (1, 2, d), "head.head.weight": (4 * z, d),
+              "head.head.bias": (4 * z,)}
+    for i in range(30):
+        b = f"blocks.{i}."
+        shapes.update({b + "modulation": (1, 6, d), b + "norm3.weight": (d,),
+                       b + "norm3.bias": (d,), b + "ffn.0.weight": (f, d), b + "ffn.0.bias": (f,),
+                       b + "ffn.2.weight": (d, f), b + "ffn.2.bias": (d,)})
+        for a in ("self_attn", "cross_attn"):
+            for p in "qkvo":
+                shapes.update({f"{b}{a}.{p}.weight": (d, d), f"{b}{a}.{p}.bias": (d,)})
+            shapes.update({f"{b}{a}.norm_q.weight": (d,), f"{b}{a}.norm_k.weight": (d,)})
+    return shapes
+
+
+def test_init_from_matches_wan_keys_on_the_full_preset():
+    from tactile_wam import load_wan_backbone
+
+    shapes = _wan_ti2v_5b_shapes()
+    assert sum(math.prod(s) for s in shapes.values()) == 4_999_787_712
+    with torch.device("meta"):
+        model = TactileWAM(Config.preset("full"))
+        sd = {k: torch.empty(s) for k, s in shapes.items()}
+    assert load_wan_backbone(model, sd) == ([], [])
+    sd["blocks.0.ffn.0.weight"] = torch.empty(10, 3072, device="meta")
+    with pytest.raises(ValueError, match="blocks.0.ffn.0.weight"):
+        load_wan_backbone(model, sd)
+
+
+def test_init_from_loads_the_backbone_only(workdir):
+    import train
+
+    from tactile_wam import WAN_BACKBONE, load_wan_backbone
+
+    source = _perturb(TactileWAM(Config.preset("tiny")), seed=5)
+    sd = {k: v for k, v in source.state_dict().items() if k.split(".")[0] in WAN_BACKBONE}
+    del sd["head.head.bias"]
+    sd["img_emb.proj.weight"] = torch.zeros(2, 2)  # a key our model lacks
+    model = TactileWAM(Config.preset("tiny"))
+    before = model.action_head[0].weight.clone()
+    missing, unexpected = load_wan_backbone(model, sd)
+    assert (missing, unexpected) == (["head.head.bias"], ["img_emb.proj.weight"])
+    assert torch.equal(model.blocks[2].ffn[0].weight, source.blocks[2].ffn[0].weight)
+    assert torch.equal(model.action_head[0].weight, before)  # new modules keep their init
+    torch.save(sd, "wan.pt")
+    train.main(TRAIN_SMALL + ["--steps", "1", "--lr", "1e-12", "--name", "init",
+                              "--init-from", "wan.pt"])
+    trained = _params("runs/init/ckpt.pt")
+    torch.testing.assert_close(trained["blocks.2.ffn.0.weight"], sd["blocks.2.ffn.0.weight"])
+
+
+def test_policy_window_ends_now_and_keeps_the_past():
+    from eval import WAMPolicy
+
+    cfg = Config.preset("tiny")
+    policy = WAMPolicy(TactileWAM(cfg).eval(), "insert the peg", execute=2)
+    policy.reset(0)
+    span = cfg.frames_per_block  # tiny: one frame per control step
+    for now in range(12):
+        frame = np.full((32, 64, 3), now, np.uint8)
+        policy.obs.append({"rgb": frame, "tactile": frame, "state": np.zeros(8, np.float32)})
+        block, ctx = policy.context()
+        past = min(cfg.blocks - 1, now // span)
+        assert block == past + 1
+        assert ctx["video"].shape[1] == 1 + past * span
+        steps = ctx["video"][0, :, 0, 0, 0].tolist()
+        assert steps == list(range(now - past * span, now + 1))  # ends at the current frame
+        assert ctx["tactile_prev"][0, 0, 0, 0] == max(steps[0] - span, 0)
+    calls = []
+    policy.reset(0)
+    policy.plan = lambda: (calls.append(len(policy.obs) - 1),
+                           setattr(policy, "queue", [np.zeros(7)] * policy.execute))
+    for now in range(8):
+        policy({"rgb": frame, "tactile": frame, "state": np.zeros(8, np.float32)})
+    assert calls == [0, 2, 4, 6]  # replans after each executed prefix of 2
 
 
 @pytest.mark.parametrize("wrapper, port", [("ddp", 29533), ("fsdp", 29534)])

@@ -10,7 +10,6 @@ config.json, log.jsonl and loss.png. Demos and the pretrained VAE are cached und
 """
 
 import argparse
-import copy
 import glob
 import hashlib
 import json
@@ -23,15 +22,16 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from tactile_wam import Config, TactileWAM, normalize, tokenize, to_unit, vae_input
+from tactile_wam import (RUN_DIR, Config, TactileWAM, load_checkpoint, load_wan_backbone,
+                         noise_streams, normalize, read_state_dict, tokenize, to_unit, vae_input)
 
 SEED = 42
 DATA_DIR = "data"
-RUN_DIR = "runs"
 # What a preset trains by default; every value can be overridden on the command line.
 TRAIN_DEFAULTS = {
     "tiny": dict(episodes=200, steps=6000, batch_size=8, lr=1e-3, vae_steps=600, ema=0.999),
-    "full": dict(episodes=800, steps=60000, batch_size=1, lr=1e-5, vae_steps=0, ema=0.9999),
+    # App. B: 8 GPUs x micro-batch 1 = a global batch of 8.
+    "full": dict(episodes=800, steps=60000, batch_size=8, lr=1e-5, vae_steps=0, ema=0.9999),
 }
 
 
@@ -57,8 +57,10 @@ class Windows:
     """Training windows of cfg.frames frames cut from episodes, one per start step.
 
     One frame per `stride` control steps, stride = actions_per_block / frames_per_block, so a
-    block of 4 L frames holds one chunk of actions. Past the episode end the last frame is
-    repeated and the actions are masked out.
+    block of 4 L frames holds one chunk of actions. A window starts at every control step, so
+    any context the closed-loop policy builds (a window ending at the current frame) is one
+    seen in training. Past the episode end the last frame is repeated and marked invalid in
+    `frame_valid`, and the actions are masked out.
     """
 
     def __init__(self, episodes: list, cfg: Config, stats: dict, text_len: int):
@@ -93,7 +95,7 @@ class Windows:
             "tactile_prev": img(ep["tactile"][prev]),
             "state": torch.from_numpy(ep["state"][anchors]).float(),
             "action": torch.from_numpy(action).float(), "action_mask": torch.from_numpy(mask),
-            "text_tokens": self.texts[e],
+            "frame_valid": torch.from_numpy(steps < n_obs), "text_tokens": self.texts[e],
         }
 
     def batch(self, indices) -> dict:
@@ -169,6 +171,12 @@ def pretrain_vae(model: TactileWAM, episodes: list, steps: int, path: str, seed:
 # ----------------------------------------------------------------------------- optimisation
 
 
+def draw_step(streams: dict, model: TactileWAM, n_windows: int, batch_size: int) -> tuple:
+    """One step's window indices and noise from separate streams (see noise_streams)."""
+    indices = torch.randint(n_windows, (batch_size,), generator=streams["index"]).tolist()
+    return indices, model.draw_noise(batch_size, streams)
+
+
 def param_groups(model: torch.nn.Module, weight_decay: float) -> list:
     """Weight decay on weight matrices only; none on biases, norms, modulation, embeddings."""
     decay, no_decay = [], []
@@ -209,27 +217,6 @@ def save_atomic(obj, path: str):
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: str, cfg: Config | None = None) -> dict:
-    """Load a checkpoint, with a clear error for a truncated file or a mismatched config."""
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except FileNotFoundError:
-        raise
-    except Exception as err:
-        raise ValueError(f"checkpoint {path} is truncated or corrupt ({type(err).__name__}: "
-                         f"{err}); delete it or train again") from err
-    if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
-        raise ValueError(f"checkpoint {path} has no model/config entries: not a Tactile-WAM run")
-    if cfg is not None:
-        diff = {k: (v, cfg.to_dict().get(k)) for k, v in ckpt["config"].items()
-                if cfg.to_dict().get(k) != v and k != "grad_checkpoint"}
-        if diff:
-            lines = ", ".join(f"{k}: checkpoint {a!r} vs requested {b!r}" for k, (a, b) in
-                              diff.items())
-            raise ValueError(f"checkpoint {path} does not match the config ({lines})")
-    return ckpt
-
-
 def full_training_state(model, opt, ema: dict, fsdp: bool) -> tuple:
     """Unsharded model, optimiser and EMA state; under FSDP a collective on every rank."""
     if not fsdp:
@@ -256,19 +243,6 @@ def load_training_state(model, opt, ema: dict, ckpt: dict, fsdp: bool):
                    options=StateDictOptions(full_state_dict=True))
     for k, v in ema.items():
         v.copy_(distribute_tensor(ckpt["ema"][k], v.device_mesh, v.placements))
-
-
-def model_from_checkpoint(ckpt: dict, weights: str = "ema") -> TactileWAM:
-    """Rebuild the model of a checkpoint; weights 'ema' or 'raw'."""
-    cfg_dict = dict(ckpt["config"])
-    for key in ("image_size", "tactile_size"):
-        cfg_dict[key] = tuple(cfg_dict[key])
-    model = TactileWAM(Config(**cfg_dict))
-    model.load_state_dict(ckpt["model"])
-    if weights == "ema":
-        model.load_state_dict(ckpt["ema"], strict=False)
-    model.vae.freeze()
-    return model.eval()
 
 
 def plot_losses(history: list, path: str, keys=("loss", "video", "tactile", "action")):
@@ -309,7 +283,11 @@ def parse_args(argv=None):
     p.add_argument("--episodes", type=int, help="demos per task")
     p.add_argument("--batch-size", type=int, help="global batch")
     p.add_argument("--lr", type=float)
-    p.add_argument("--vae-steps", type=int)
+    p.add_argument("--vae-steps", type=int, help="VAE stand-in pretraining steps")
+    p.add_argument("--vae", metavar="PATH", help="a VAE stand-in state dict to freeze, instead "
+                   "of pretraining one")
+    p.add_argument("--init-from", metavar="PATH", help="a Wan2.2-TI2V-5B WanModel state dict "
+                   "(.pt, .safetensors or a folder of shards) to load into the backbone")
     p.add_argument("--seed", type=int, default=SEED)
     p.add_argument("--name", help="run name (default: <tasks>-<variant>-<preset>)")
     p.add_argument("--resume", action="store_true", help="continue runs/<name>/ckpt.pt")
@@ -327,6 +305,11 @@ def parse_args(argv=None):
         if getattr(args, key, None) is None:
             setattr(args, key, value)
     args.name = args.name or f"{args.tasks.replace(',', '+')}-{args.variant}-{args.preset}"
+    if args.vae is not None and not os.path.exists(args.vae):
+        p.error(f"--vae {args.vae}: no such file")
+    if args.vae is None and args.vae_steps <= 0:
+        p.error(f"the {args.preset} preset would freeze a random VAE: pass --vae PATH (a "
+                f"pretrained stand-in) or --vae-steps N with N > 0 to pretrain one")
     return args
 
 
@@ -394,12 +377,18 @@ def main(argv=None):
                                    cfg.latent_channels, cfg.spatial_factor, cfg.vae_width,
                                    list(size)]).encode()).hexdigest()[:10]
     vae_path = os.path.join(DATA_DIR, f"vae-{args.preset}-{tag}.pt")
+    if args.vae:
+        vae_path = args.vae
     if rank == 0:
         pretrain_vae(model, episodes, args.vae_steps, vae_path, args.seed)
     if world > 1:
         dist.barrier()
     if rank > 0:  # the other ranks load what rank 0 cached
         pretrain_vae(model, episodes, args.vae_steps, vae_path, args.seed)
+    if args.init_from:
+        missing, unexpected = load_wan_backbone(model, read_state_dict(args.init_from))
+        log0(f"loaded the backbone from {args.init_from}: {len(missing)} missing keys "
+             f"{missing[:5]}, {len(unexpected)} unexpected keys {unexpected[:5]}")
 
     # 3. Normalisation (App. B) and the training windows with their latents.
     stats = fit_normalization(episodes)
@@ -424,13 +413,14 @@ def main(argv=None):
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(args.steps))
     ema = {n: p.detach().float().clone() for n, p in model.named_parameters() if p.requires_grad}
     trainable = [p for p in model.parameters() if p.requires_grad]
-    gen = torch.Generator().manual_seed(args.seed)  # batches and noise, saved for --resume
+    streams = noise_streams(args.seed)  # batches and noise, saved for --resume
     step, history = 0, []
     if args.resume and os.path.exists(ckpt_path):
         ckpt = load_checkpoint(ckpt_path, cfg)
         load_training_state(model, opt, ema, ckpt, fsdp)
         sched.load_state_dict(ckpt["scheduler"])
-        gen.set_state(ckpt["generator"])
+        for name, state in ckpt["generators"].items():
+            streams[name].set_state(state)
         step, history = ckpt["step"], ckpt["history"]
         log0(f"resumed {ckpt_path} at step {step}")
 
@@ -440,7 +430,7 @@ def main(argv=None):
             return
         ckpt = {"model": model_sd, "ema": ema_sd, "optimizer": opt_sd,
                 "scheduler": sched.state_dict(), "step": step, "config": cfg.to_dict(),
-                "normalization": stats, "generator": gen.get_state(), "history": history,
+                "normalization": stats, "generators": {k: g.get_state() for k, g in streams.items()}, "history": history,
                 "tasks": tasks, "train_seeds": [int(e["seed"]) for e in episodes],
                 "args": vars(args), "final": final}
         save_atomic(ckpt, ckpt_path)
@@ -458,8 +448,7 @@ def main(argv=None):
     t_last, logged = time.time(), step
     stop_at = min(args.steps, step + args.stop_after) if args.stop_after else args.steps
     while step < stop_at:
-        indices = torch.randint(len(data), (args.batch_size,), generator=gen).tolist()
-        noise = model.draw_noise(args.batch_size, gen)
+        indices, noise = draw_step(streams, model, len(data), args.batch_size)
         mine = slice(rank * local, (rank + 1) * local)  # every rank draws all, keeps its slice
         batch = data.batch(indices[mine])
         with autocast:
