@@ -4,7 +4,7 @@
     python bench.py model --repeats 50
     python bench.py table  [--seeds 50]        # expert / tactile-blind success per task
     python bench.py env-speed [--steps 300]    # control steps/s, tiny and 320x160
-    python bench.py random [--episodes 200]    # random actions: no NaN, warnings, runaways
+    python bench.py random [--episodes 1000]   # random actions: NaN, warnings, forces
     python bench.py collect --task peg [--episodes 100]   # demo collection time
     python bench.py video --task peg [--out media]        # MP4 + PNG strip of an expert run
 
@@ -137,27 +137,42 @@ def speed(steps):
             print(f"{name:8s} rgb+tactile {size[0]}x{size[1]}: {rate:6.0f} steps/s")
 
 
-def random_episodes(episodes):
-    for name in envs.TASKS:
+def random_episodes(episodes, tasks=None) -> dict:
+    """Random actions on every task: counts the episodes with a NaN, a MuJoCo warning, a pad
+    force above RUNAWAY_N or an observation outside the observation space (all of them "bad");
+    prints one line per task and returns {task: counts, steps and peak pad force in N}."""
+    report = {}
+    for name in tasks or envs.TASKS:
         env = envs.make(name)
         rng = np.random.default_rng(0)
-        bad, peak, steps = 0, 0.0, 0
+        counts = dict.fromkeys(("nan", "warning", "runaway", "outside", "bad"), 0)
+        peak, steps = 0.0, 0
         for seed in range(episodes):
             env.reset(seed=seed)
-            for _ in range(env.max_steps):
+            flags, done = set(), False
+            while not done:
                 obs, _, term, trunc, info = env.step(rng.uniform(-1, 1, 7))
-                steps += 1
-                peak = max(peak, float(info["normal_force"].max()))
-                finite = np.isfinite(env.data.qpos).all() and np.isfinite(obs["state"]).all()
-                if not finite or info["normal_force"].max() > RUNAWAY_N:
-                    bad += 1
-                    break
-                if term or trunc:
-                    break
-            warnings = sum(w.number for w in env.data.warning)
-            bad += warnings > 0
-        print(f"{name:8s} {episodes} random episodes, {steps} steps: {bad} bad "
-              f"(NaN, MuJoCo warning or force > {RUNAWAY_N:.0f} N); peak pad force {peak:.1f} N")
+                steps, force = steps + 1, float(info["normal_force"].max())
+                peak = max(peak, force)
+                if not (np.isfinite(env.data.qpos).all() and np.isfinite(obs["state"]).all()):
+                    flags.add("nan")
+                if force > RUNAWAY_N:
+                    flags.add("runaway")
+                if obs not in env.observation_space:
+                    flags.add("outside")
+                done = term or trunc or "nan" in flags
+            if sum(w.number for w in env.data.warning):  # mj_resetData clears the counters
+                flags.add("warning")
+            for flag in flags:
+                counts[flag] += 1
+            counts["bad"] += bool(flags)
+        env.close()
+        print(f"{name:8s} {episodes} random episodes, {steps} steps: {counts['bad']} bad "
+              f"({counts['nan']} NaN, {counts['warning']} MuJoCo warning, {counts['runaway']} "
+              f"force > {RUNAWAY_N:.0f} N, {counts['outside']} outside the observation space); "
+              f"peak pad force {peak:.1f} N", flush=True)
+        report[name] = {**counts, "episodes": episodes, "steps": steps, "peak_n": peak}
+    return report
 
 
 def collect_time(task, episodes, out):
@@ -253,7 +268,7 @@ def main(argv=None):
     elif a.command == "env-speed":
         speed(a.steps)
     elif a.command == "random":
-        random_episodes(a.episodes or 200)
+        random_episodes(a.episodes or 1000)
     elif a.command == "collect":
         collect_time(a.task, a.episodes or 100, os.path.join(a.out, f"demos_{a.task}"))
     else:

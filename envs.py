@@ -31,11 +31,13 @@ Tasks (TASKS; what only touch reveals -> what the tactile-blind expert assumes i
   search  dim light and camera noise; the box lies anywhere in a 10 cm region -> its centre.
 """
 import functools
+import operator
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede the mujoco import
 
 import cv2
+import gymnasium
 import mujoco
 import numpy as np
 
@@ -253,16 +255,27 @@ def gel_image(depth, shear_px, height, width):
 
 
 # ----------------------------------------------------------------------------- environment
-class TactileEnv:
-    """A Gymnasium-style env of one task (see module docstring for spaces and units)."""
+class TactileEnv(gymnasium.Env):
+    """A Gymnasium env of one task (see module docstring for spaces and units).
 
-    def __init__(self, task, rgb_size=(32, 64), tactile_size=(32, 64), dim=False, max_steps=None):
+    task: a Task or the name of one in TASKS. render() returns the noise-free [front | wrist]
+    views above the [left | right] pads, (H + Ht', W, 3) uint8.
+    """
+    metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
+
+    def __init__(self, task, rgb_size=(32, 64), tactile_size=(32, 64), dim=False, max_steps=None,
+                 render_mode="rgb_array"):
         for name, size in (("rgb_size", rgb_size), ("tactile_size", tactile_size)):
             if len(size) != 2 or size[1] % 2 or min(size) < 8:
                 raise ValueError(f"{name} must be (H, W) with even W and H, W >= 8, got {size}")
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be None or one of "
+                             f"{self.metadata['render_modes']}, got {render_mode!r}")
+        task = TASKS[task] if isinstance(task, str) else task
         self.task = task
         self.dim = dim or task.always_dim
         self.rgb_size, self.tactile_size = tuple(rgb_size), tuple(tactile_size)
+        self.render_mode = render_mode
         self.model = mujoco.MjModel.from_xml_string(scene_xml(task.objects_xml(), self.dim))
         self.data = mujoco.MjData(self.model)
         self.instruction = task.instruction
@@ -275,8 +288,20 @@ class TactileEnv:
         self._renderer = None
         self._pads = [self._pad_layout(side) for side in ("left", "right")]
         self._qadr = {j: self.model.joint(j).qposadr[0] for j in GRIPPER_JOINTS}
-        self.rng = np.random.default_rng()
+        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
+        image = functools.partial(gymnasium.spaces.Box, 0, 255, dtype=np.uint8)
+        self.observation_space = gymnasium.spaces.Dict({
+            "rgb": image((*self.rgb_size, 3)), "tactile": image((*self.tactile_size, 3)),
+            "state": gymnasium.spaces.Box(*self._state_bounds(), dtype=np.float32)})
         self.reset()
+
+    def _state_bounds(self):
+        """(low, high) of `state`: the joint ranges, widened because MuJoCo's limits are soft."""
+        margin = 0.05  # m or rad
+        ranges = [self.model.joint(j).range for j in GRIPPER_JOINTS]
+        low = [*(r[0] for r in ranges[:3]), -1.0, ranges[3][0], ranges[4][0], 0.0, -1.0]
+        high = [*(r[1] for r in ranges[:3]), 1.0, ranges[3][1], ranges[4][1], 2 * OPEN_MAX_M, 1.0]
+        return (np.float32(low) - margin, np.float32(high) + margin)
 
     # -- layout helpers -----------------------------------------------------------------------
     def _pad_layout(self, side):
@@ -297,8 +322,8 @@ class TactileEnv:
 
     # -- reset / step -------------------------------------------------------------------------
     def reset(self, seed=None, options=None):
-        if seed is not None:
-            self.rng = np.random.default_rng(seed)
+        super().reset(seed=None if seed is None else operator.index(seed))
+        self.rng = self.np_random  # one generator: Gymnasium's checks inspect np_random
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         self.t = 0
@@ -320,12 +345,17 @@ class TactileEnv:
         return obs, self._info()
 
     def step(self, action):
-        action = np.asarray(action, dtype=np.float64)
+        action = np.asarray(action)
+        if action.dtype.kind not in "iuf":
+            raise ValueError(f"action must be real numbers (float32 in [-1, 1]), got dtype "
+                             f"{action.dtype}")
         if action.shape not in ((ACTION_DIM,), (MODEL_ACTION_DIM,)):
             raise ValueError(f"action must have shape ({ACTION_DIM},) or the zero-padded "
                              f"({MODEL_ACTION_DIM},), got {action.shape}")
+        action = action.astype(np.float64)
         if not np.all(np.isfinite(action)):
-            raise ValueError(f"action has non-finite values: action={action.tolist()}")
+            raise ValueError(f"action has non-finite values (NaN or inf): "
+                             f"action={action.tolist()}")
         a = np.clip(action[:ACTION_DIM], -1.0, 1.0) * self.action_mask[:ACTION_DIM]
         d = self.data
         q = np.array([d.qpos[self._qadr[j]] for j in GRIPPER_JOINTS])
@@ -427,7 +457,7 @@ class TactileEnv:
         return np.array([q["x"], q["y"], q["z"], 0.0, q["pitch"], q["yaw"], opening, 0.0],
                         dtype=np.float32)
 
-    def render_rgb(self):
+    def render_rgb(self, noise=True):
         h, w = self.rgb_size
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, h, w // 2)
@@ -436,7 +466,7 @@ class TactileEnv:
             self._renderer.update_scene(self.data, camera=cam)
             views.append(self._renderer.render())
         rgb = np.concatenate(views, axis=1)
-        if self.dim:  # sensor noise of a dark exposure
+        if self.dim and noise:  # sensor noise of a dark exposure
             noise = self.rng.normal(0.0, 8.0, rgb.shape)
             rgb = np.clip(rgb + noise, 0, 255).astype(np.uint8)
         return rgb
@@ -454,6 +484,15 @@ class TactileEnv:
                 "shear": self._shear.astype(np.float32),
                 "depth": self.depth_maps().astype(np.float32),
                 "success": bool(self.task.success(self)), "t": self.t}
+
+    def render(self):
+        """Gymnasium's rgb_array frame; noise-free, so rendering never moves the episode's rng."""
+        if self.render_mode is None:
+            return None
+        rgb, tactile = self.render_rgb(noise=False), self.render_tactile()
+        height = round(tactile.shape[0] * rgb.shape[1] / tactile.shape[1])
+        tactile = cv2.resize(tactile, (rgb.shape[1], height), interpolation=cv2.INTER_NEAREST)
+        return np.concatenate([rgb, tactile])
 
     def close(self):
         if self._renderer is not None:
@@ -806,7 +845,9 @@ TASKS = {t.name: t for t in (
 
 
 def make(name, **options):
-    """Build the env of a registered task. Options: rgb_size, tactile_size, dim, max_steps."""
+    """The bare env of a task (no Gymnasium wrappers). Options: rgb_size, tactile_size, dim,
+    max_steps, render_mode. gymnasium.make("TactileWAM/<name>-v0", **options) builds the same
+    env inside Gymnasium's checking wrappers."""
     if name not in TASKS:
         raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(sorted(TASKS))}")
     return TactileEnv(TASKS[name], **options)
@@ -875,3 +916,10 @@ def collect(task, episodes, seed, out_dir, noise_std=NOISE_STD, **options):
         paths.append(path)
     env.close()
     return paths
+
+
+# ----------------------------------------------------------------------------- Gymnasium
+# Every task as TactileWAM/<name>-v0. No TimeLimit wrapper: the env truncates at max_steps.
+for _name in TASKS:
+    gymnasium.register(f"TactileWAM/{_name}-v0", entry_point=f"{__name__}:TactileEnv",
+                       kwargs={"task": _name})
