@@ -6,7 +6,7 @@
     python bench.py env-speed [--steps 300]    # control steps/s, tiny and 320x160
     python bench.py random [--episodes 1000]   # random actions: NaN, warnings, forces
     python bench.py collect --task peg [--episodes 100]   # demo collection time
-    python bench.py video --task peg [--out media]        # MP4 + PNG strip of an expert run
+    python bench.py video --task peg [--out media]        # MP4, PNG strip, contact PNG
 
 Figures for the whole default run (wall time, peak memory) come from timing the run itself:
     /usr/bin/time -v python train.py --tiny     # 'Maximum resident set size'
@@ -186,45 +186,31 @@ def collect_time(task, episodes, out):
 # ----------------------------------------------------------------------------- pictures
 
 
-def plot_contact(infos, width, height, cursor=None):
-    """Normal force and slip of both pads over time, drawn with cv2 (no matplotlib)."""
-    img = np.full((height, width, 3), 255, np.uint8)
-    force = np.array([i["normal_force"] for i in infos])  # (T, 2)
-    slip = np.array([i["slip"] for i in infos])  # (T, 2)
-    pad = 40
-    x = pad + np.arange(len(infos)) * (width - 2 * pad) / max(1, len(infos) - 1)
-    half = (height - 30) // 2
-    panels = (("normal force [N]", force, 20), ("slip [m/s]", slip, 20 + half))
-    for label, series, top in panels:
-        peak = max(series.max(), 1e-6)
-        cv2.rectangle(img, (pad, top), (width - pad, top + half - 15), (200, 200, 200), 1)
-        cv2.putText(img, f"{label}  max {peak:.3g}", (pad + 4, top + 12),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-        for k, colour in ((0, (200, 60, 30)), (1, (30, 90, 200))):  # left red, right blue
-            y = top + half - 15 - series[:, k] / peak * (half - 30)
-            pts = np.stack([x, y], 1).round().astype(np.int32)
-            cv2.polylines(img, [pts], False, colour, 1, cv2.LINE_AA)
-    cv2.putText(img, "left pad", (width - pad - 140, height - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
-                (200, 60, 30), 1, cv2.LINE_AA)
-    cv2.putText(img, "right pad", (width - pad - 70, height - 8), cv2.FONT_HERSHEY_SIMPLEX,
-                0.4, (30, 90, 200), 1, cv2.LINE_AA)
-    if cursor is not None:
-        cx = int(round(x[cursor]))
-        cv2.line(img, (cx, 15), (cx, height - 20), (0, 0, 0), 1)
-    return img
-
-
 def pictures(task, out, seed=0, columns=6):
-    """MP4 of an expert episode at the paper's resolution, and a PNG strip of some frames."""
+    """An expert episode at the paper's resolution: an MP4 of the views and pads (2x) above its
+    contact timeline with a moving cursor, the timeline as a PNG, and a PNG strip of frames."""
+    import eval as evaluate
+    import plots
+
     os.makedirs(out, exist_ok=True)
     env = envs.make(task, rgb_size=PAPER_SIZE, tactile_size=PAPER_SIZE)
     success, steps, frames = rollout(env, seed)
-    infos = [info for _, info in frames]
-    width = PAPER_SIZE[1]
+    records = [evaluate.contact_record(t, info, frames[max(t - 1, 0)][0], obs)
+               for t, (obs, info) in enumerate(frames)]
+    path_plot = os.path.join(out, f"{task}_expert_contact.png")
+    width = 2 * PAPER_SIZE[1]
+    fig = plots.contact_timeline(records, path_plot, f"{task}: expert, seed {seed}",
+                                 size_px=(width, 560), dpi=80)
+    panel = plots.to_rgb(fig)
+    cursor_x = fig.axes[-1].transData.transform([(t, 0) for t in range(len(frames))])[:, 0]
     path_mp4 = os.path.join(out, f"{task}_expert.mp4")
     video = None
     for t, (obs, _) in enumerate(frames):
-        frame = np.concatenate([obs["rgb"], obs["tactile"], plot_contact(infos, width, 160, t)])
+        plot = panel.copy()
+        cv2.line(plot, (int(round(cursor_x[t])), 0), (int(round(cursor_x[t])), len(plot) - 1),
+                 (0, 0, 0), 1)
+        views = np.concatenate([obs["rgb"], obs["tactile"]]).repeat(2, axis=0).repeat(2, axis=1)
+        frame = np.concatenate([views, plot])
         if video is None:
             video = cv2.VideoWriter(path_mp4, cv2.VideoWriter_fourcc(*"mp4v"), envs.CONTROL_HZ,
                                     (frame.shape[1], frame.shape[0]))
@@ -239,14 +225,14 @@ def pictures(task, out, seed=0, columns=6):
                     cv2.LINE_AA)
         cols.append(col)
     strip = np.concatenate(cols, axis=1)
-    plot = plot_contact(infos, strip.shape[1], 200)
     title = np.full((24, strip.shape[1], 3), 255, np.uint8)
     cv2.putText(title, f"{task}: '{env.instruction}'  success={success}  steps={steps}  "
                 "(rows: [front | wrist] camera, [left | right] tactile pad)", (6, 17),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     path_png = os.path.join(out, f"{task}_expert.png")
-    cv2.imwrite(path_png, cv2.cvtColor(np.concatenate([title, strip, plot]), cv2.COLOR_RGB2BGR))
-    print(f"wrote {path_mp4} ({len(frames)} frames) and {path_png}; success={success}")
+    cv2.imwrite(path_png, cv2.cvtColor(np.concatenate([title, strip]), cv2.COLOR_RGB2BGR))
+    print(f"wrote {path_mp4} ({len(frames)} frames), {path_png} and {path_plot}; "
+          f"success={success}")
 
 
 def main(argv=None):

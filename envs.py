@@ -31,6 +31,7 @@ Tasks (TASKS; what only touch reveals -> what the tactile-blind expert assumes i
   search  dim light and camera noise; the box lies anywhere in a 10 cm region -> its centre.
 """
 import functools
+import glob
 import operator
 import os
 
@@ -865,7 +866,7 @@ NOISE_STD = 0.1  # executed-action noise on the used motion dims (labels stay cl
 
 
 def collect(task, episodes, seed, out_dir, noise_std=NOISE_STD, **options):
-    """Record expert demonstrations, one .npz per episode; returns the written paths.
+    """Record expert demonstrations, one .npz per episode; returns the paths of all of them.
 
     The executed action is the expert's plus Gaussian noise (not on grip), while the stored
     label is the expert's own action at every visited state, so demos show corrections.
@@ -874,15 +875,23 @@ def collect(task, episodes, seed, out_dir, noise_std=NOISE_STD, **options):
     state_mask (8,) bool, instruction str, normal_force (T+1, 2) N, slip (T+1, 2) m/s,
     shear (T+1, 2, 2) m, depth (T+1, 2, TAXELS, TAXELS) m, success bool, seed int,
     control_hz int. Episode i uses reset seed and noise drawn from (seed, i): reproducible.
+    Each file is written to a temporary name and renamed, so a killed collection leaves only
+    whole episodes; run again, it skips them and gives the files of an uninterrupted run.
     """
     from tqdm import tqdm
 
     os.makedirs(out_dir, exist_ok=True)
+    for stale in glob.glob(os.path.join(out_dir, f"{task}_*.npz.tmp*")):  # a killed write
+        os.remove(stale)
     env = make(task, **options)
     paths = []
     noise_mask = env.action_mask.copy()
     noise_mask[6:] = False
     for i in tqdm(range(episodes), desc=f"collect {task}"):
+        path = os.path.join(out_dir, f"{task}_{i:05d}.npz")
+        paths.append(path)
+        if os.path.exists(path):
+            continue
         ep_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
         noise_rng = np.random.default_rng([seed, i, 1])
         obs, info = env.reset(seed=ep_seed)
@@ -905,15 +914,20 @@ def collect(task, episodes, seed, out_dir, noise_std=NOISE_STD, **options):
                 frames[k].append(obs[k])
             for k in contact:
                 contact[k].append(info[k])
-        path = os.path.join(out_dir, f"{task}_{i:05d}.npz")
-        np.savez_compressed(
-            path, **{k: np.stack(v) for k, v in frames.items()},
-            **{k: np.stack(v).astype(np.float32) for k, v in contact.items()},
-            action=np.stack(labels), executed=np.stack(executed),
-            action_mask=env.action_mask, state_mask=env.state_mask,
-            instruction=np.str_(env.instruction), success=np.bool_(info["success"]),
-            seed=np.int64(ep_seed), control_hz=np.int64(CONTROL_HZ))
-        paths.append(path)
+        tmp = f"{path}.tmp{os.getpid()}"
+        try:
+            with open(tmp, "wb") as f:  # a file object: savez would append .npz to a name
+                np.savez_compressed(
+                    f, **{k: np.stack(v) for k, v in frames.items()},
+                    **{k: np.stack(v).astype(np.float32) for k, v in contact.items()},
+                    action=np.stack(labels), executed=np.stack(executed),
+                    action_mask=env.action_mask, state_mask=env.state_mask,
+                    instruction=np.str_(env.instruction), success=np.bool_(info["success"]),
+                    seed=np.int64(ep_seed), control_hz=np.int64(CONTROL_HZ))
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
     env.close()
     return paths
 

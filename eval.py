@@ -125,6 +125,28 @@ class WAMPolicy:
         return frames
 
 
+def check_trained_on(ckpt: dict, path: str, task: str):
+    """A checkpoint evaluated on a task it was not trained on fails before any trial runs."""
+    tasks = ckpt.get("tasks", [])
+    if task not in tasks:
+        raise ValueError(f"checkpoint {path} was trained on {tasks}, not on {task!r}: pass "
+                         f"--task one of {tasks}, or a --ckpt trained on {task!r} "
+                         f"(python train.py --tiny --tasks {task})")
+
+
+def contact_record(t: int, info: dict, prev_obs: dict, obs: dict, phi_pred=None,
+                   bias=None) -> dict:
+    """One control step for plots.contact_timeline; phi_obs is Phi of the last two frames."""
+    from proxy import phi
+
+    def unit(img):
+        return torch.from_numpy(np.moveaxis(img, -1, 0)).double() / 255.0  # (3, H, W)
+
+    return {"t": t, "normal_force": info["normal_force"], "slip": info["slip"],
+            "phi_obs": phi(unit(prev_obs["tactile"]), unit(obs["tactile"])).numpy(),
+            "phi_pred": phi_pred, "bias": bias}
+
+
 def random_policy(seed: int):
     rng = np.random.default_rng(seed)
     return lambda obs: rng.uniform(-1, 1, 7).astype(np.float32)
@@ -159,10 +181,14 @@ def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execu
 
     env = envs.make(task, dim=dim, rgb_size=size, tactile_size=size)
     wam = WAMPolicy(model, env.instruction, execute, steps) if policy == "model" else None
-    results, writer = [], None
+    results, writer, records = [], None, []
     for i in tqdm(range(trials), desc=f"eval {task} {policy}", leave=False):
         seed = seed_base + i
         obs, info = env.reset(seed=seed)
+        # Expert and random rollouts; a model's timeline also needs its Phi-hat and bias.
+        timeline = i == 0 and video_path is not None and wam is None
+        if timeline:
+            records.append(contact_record(0, info, obs, obs))
         if policy == "model":
             wam.reset(seed)
             wam.decode = video_path is not None and i == 0
@@ -181,11 +207,18 @@ def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execu
                                              env.control_hz, (w, h))
                 since = (len(wam.obs) - 1 - wam.start) % wam.k if wam else 0
                 writer.write(tile(obs, wam.predicted if wam else None, since))
-            obs, _, terminated, truncated, info = env.step(a)
+            prev, (obs, _, terminated, truncated, info) = obs, env.step(a)
             done, t = terminated or truncated, t + 1
+            if timeline:
+                records.append(contact_record(t, info, prev, obs))
         results.append({"seed": seed, "success": bool(info["success"]), "steps": t})
     if writer is not None:
         writer.release()
+    if records:
+        import plots
+
+        plots.contact_timeline(records, video_path.replace(".mp4", "-contact.png"),
+                               f"{task}: {policy}, seed {seed_base}")
     env.close()
     return results
 
@@ -206,6 +239,11 @@ def main(argv=None):
     p.add_argument("--validation", action="store_true",
                    help=f"seeds {VALIDATION_SEED_BASE} + i instead of the evaluation seeds")
     args = p.parse_args(argv)
+    import envs
+
+    if args.task not in envs.TASKS:
+        raise ValueError(f"--task {args.task!r} is unknown; valid tasks: "
+                         f"{', '.join(sorted(envs.TASKS))}")
     # A policy call is a batch of one: overhead-bound, and more threads only contend.
     torch.set_num_threads(1)
 
@@ -221,6 +259,7 @@ def main(argv=None):
                   f"or pass --ckpt PATH (or --policy expert|random)", file=sys.stderr)
             return 1
         ckpt = train.load_checkpoint(ckpt_path)
+        check_trained_on(ckpt, ckpt_path, args.task)
         model = train.model_from_checkpoint(ckpt, args.weights)
         overlap = set(ckpt.get("train_seeds", [])) & {seed_base + i for i in range(args.trials)}
         if overlap:

@@ -1,5 +1,6 @@
 """Tests: exact properties of the paper's formulas, masks and invariances, on the CPU in seconds."""
 
+import functools
 import json
 import os
 
@@ -732,3 +733,234 @@ def test_two_processes_match_one(workdir, wrapper, port):
     one, two = _params("runs/one/ckpt.pt"), _params("runs/two/ckpt.pt")
     for k in one:
         torch.testing.assert_close(one[k], two[k], atol=2e-6, rtol=1e-4, msg=k)
+
+# ------------------------------------------------------------------ gymnasium, bad input, plots
+
+SMALL = {"rgb_size": (16, 32), "tactile_size": (16, 32)}  # fast: check_env resets many times
+
+
+@pytest.mark.parametrize("name", sorted(envs.TASKS))
+def test_check_env_passes_without_warnings(name):
+    import warnings
+
+    import gymnasium
+    from gymnasium.utils.env_checker import check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # Gymnasium's checks warn rather than fail
+        env = gymnasium.make(f"TactileWAM/{name}-v0", **SMALL)
+        check_env(env.unwrapped)
+    assert type(env.unwrapped) is envs.TactileEnv and type(envs.make(name)) is envs.TactileEnv
+    assert env.observation_space["rgb"].shape == (16, 32, 3)
+    assert env.action_space.shape == (7,) and env.action_space.dtype == np.float32
+    assert env.metadata["render_fps"] == envs.CONTROL_HZ
+    env.reset(seed=0)
+    assert env.render().shape == (16 + 16, 32, 3)
+
+
+def test_gymnasium_make_replays_a_seed_bit_for_bit():
+    import gymnasium
+
+    def episode(env, seed):
+        env.action_space.seed(0)
+        out = [env.reset(seed=seed)]
+        for _ in range(5):
+            out.append(env.step(env.action_space.sample())[::4])  # (obs, info)
+        return out
+
+    make = functools.partial(gymnasium.make, "TactileWAM/search-v0", **SMALL)  # camera noise
+    a, b, bare = episode(make(), 3), episode(make(), 3), episode(envs.make("search", **SMALL), 3)
+    for (oa, ia), (ob, ib), (oc, ic) in zip(a, b, bare):
+        for k in oa:
+            np.testing.assert_array_equal(oa[k], ob[k])
+            np.testing.assert_array_equal(oa[k], oc[k])
+        np.testing.assert_array_equal(ia["normal_force"], ib["normal_force"])
+    assert not np.array_equal(a[-1][0]["rgb"], episode(make(), 4)[-1][0]["rgb"])
+    env = gymnasium.make("TactileWAM/peg-v0", dim=True, max_steps=3, **SMALL)
+    assert env.unwrapped.dim and env.unwrapped.max_steps == 3
+
+
+def test_bad_actions_name_what_was_expected_and_change_nothing():
+    import gymnasium
+
+    for env in (envs.make("peg", **SMALL), gymnasium.make("TactileWAM/peg-v0", **SMALL)):
+        env.reset(seed=0)
+        qpos = env.unwrapped.data.qpos.copy()
+        for action, message in ((np.array(list("abcdefg")), "dtype <U1"),
+                                (np.ones(7, dtype=bool), "dtype bool"),
+                                (np.zeros((7, 1)), r"shape \(7,\).*got \(7, 1\)"),
+                                (np.full(7, np.nan), "NaN"),
+                                ([0, 0, np.inf, 0, 0, 0, 0], "NaN or inf")):
+            with pytest.raises(ValueError, match=message):
+                env.step(action)
+        assert env.unwrapped.t == 0 and np.array_equal(env.unwrapped.data.qpos, qpos)
+        env.step(np.zeros(7, dtype=np.int64))  # integers are numbers too
+
+
+def _npz_arrays(path):
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_interrupted_collection_resumes_to_the_same_files(tmp_path, monkeypatch):
+    whole = envs.collect("peg", 3, 0, str(tmp_path / "whole"))
+    out = tmp_path / "cut"
+    savez, calls = np.savez_compressed, []
+
+    def killed_on_the_second(file, **arrays):
+        calls.append(file)
+        if len(calls) == 2:
+            file.write(b"PK\x03\x04 half an episode")
+            raise KeyboardInterrupt
+        savez(file, **arrays)
+
+    monkeypatch.setattr(np, "savez_compressed", killed_on_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        envs.collect("peg", 3, 0, str(out))
+    monkeypatch.undo()
+    assert sorted(os.listdir(out)) == ["peg_00000.npz"]  # no half-written episode
+    (out / "peg_00001.npz.tmp999").write_bytes(b"left by a SIGKILL")
+    first = (out / "peg_00000.npz").stat().st_mtime_ns
+    resumed = envs.collect("peg", 3, 0, str(out))
+    assert sorted(os.listdir(out)) == ["peg_00000.npz", "peg_00001.npz", "peg_00002.npz"]
+    assert (out / "peg_00000.npz").stat().st_mtime_ns == first  # skipped, not redone
+    for p, q in zip(whole, resumed):
+        a, b = _npz_arrays(p), _npz_arrays(q)
+        assert a.keys() == b.keys()
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_corrupt_demo_names_the_file_and_recollects_after_deleting(workdir):
+    import train
+
+    eps = train.demos("peg", 2, 0, (32, 64))
+    path = workdir / "data" / "peg-2ep-seed0-32x64" / "peg_00001.npz"
+    data = path.read_bytes()
+    for broken in (data[: len(data) // 2], b"not a zip file"):
+        path.write_bytes(broken)
+        with pytest.raises(ValueError, match="peg_00001.npz is truncated or corrupt.*delete it"):
+            train.demos("peg", 2, 0, (32, 64))
+    path.unlink()
+    again = train.demos("peg", 2, 0, (32, 64))
+    np.testing.assert_array_equal(again[1]["tactile"], eps[1]["tactile"])
+
+
+def test_demo_of_another_task_or_size_is_refused(workdir):
+    import shutil
+
+    import train
+
+    train.demos("peg", 1, 0, (32, 64))
+    shutil.copytree("data/peg-1ep-seed0-32x64", "data/lift-1ep-seed0-32x64")
+    with pytest.raises(ValueError, match="peg_00000.npz is not of task 'lift'"):
+        train.demos("lift", 1, 0, (32, 64))
+    shutil.copytree("data/peg-1ep-seed0-32x64", "data/peg-1ep-seed0-64x128")
+    with pytest.raises(ValueError, match=r"rgb frames of \(32, 64\).*asks for \(64, 128\)"):
+        train.demos("peg", 1, 0, (64, 128))
+
+
+def test_unknown_names_and_bad_overrides_fail_before_anything_is_written(workdir):
+    import eval as evaluate
+    import train
+
+    for argv, message in ((["--tasks", "peg,pge"], r"unknown task\(s\) \['pge'\]"),
+                          (["--variant", "nope"], "--variant 'nope' is unknown"),
+                          (["--set", "dim=abc"], "dim=abc: expected int.*3072.*'abc'"),
+                          (["--set", "image_size=5"], r"expected tuple of 2 ints.*got 5"),
+                          (["--set", "heads=True"], "expected int"),
+                          (["--set", "variant=rgb"], "set by --variant")):
+        with pytest.raises(ValueError, match=message):
+            train.main(TRAIN_SMALL + argv)
+    with pytest.raises(ValueError, match="--task 'pge' is unknown; valid tasks: lift"):
+        evaluate.main(["--task", "pge"])
+    assert not os.listdir(workdir)  # no runs/ or data/ folder
+    assert train.config_overrides(["lambda_proxy=1", "image_size=(64, 128)", "attention=flex"]) \
+        == {"lambda_proxy": 1.0, "image_size": (64, 128), "attention": "flex"}
+
+
+def test_eval_refuses_a_checkpoint_of_another_task(workdir):
+    import eval as evaluate
+    import train
+
+    train.save_atomic({"model": {}, "config": {}, "tasks": ["peg", "sort"]}, "runs/x/ckpt.pt")
+    with pytest.raises(ValueError, match=r"trained on \['peg', 'sort'\], not on 'lift'"):
+        evaluate.main(["--task", "lift", "--ckpt", "runs/x/ckpt.pt"])
+    assert os.listdir("runs/x") == ["ckpt.pt"]
+
+
+@pytest.mark.parametrize("name", sorted(envs.TASKS))
+def test_random_soak_has_no_bad_episodes(name):
+    import bench
+
+    report = bench.random_episodes(20, [name])[name]
+    assert report["bad"] == 0 and report["episodes"] == 20, report
+    assert report["steps"] >= 20 and 0 < report["peak_n"] < bench.RUNAWAY_N
+
+
+def _png(path):
+    import cv2
+
+    img = cv2.imread(str(path))
+    assert img is not None and img.std() > 0, path  # a readable, non-blank PNG
+    return img
+
+
+def test_loss_curves_have_a_log_axis_and_a_line_per_term(tmp_path):
+    import plots
+    import train
+
+    history = [{"step": s, "loss": 1 / s, "video": 0.5 / s, "tactile": 0.0, "action": 0.2 / s,
+                "proxy": 1e-8, "lr": 1e-3} for s in range(10, 110, 10)]
+    fig = plots.loss_curves(history, str(tmp_path / "a.png"))
+    ax = fig.axes[0]
+    assert ax.get_yscale() == "log" and ax.get_xlabel() == "step"
+    lines = {line.get_label(): line for line in ax.get_lines()}
+    assert set(lines) == {"loss", "video", "action", "proxy"}  # an all-zero term has no line
+    np.testing.assert_array_equal(lines["video"].get_xdata(), range(10, 110, 10))
+    np.testing.assert_allclose(lines["video"].get_ydata(), [r["video"] for r in history])
+    train.plot_losses(history, str(tmp_path / "loss.png"))
+    assert _png(tmp_path / "loss.png").shape == (480, 800, 3)
+
+
+def test_contact_timeline_draws_what_was_recorded(tmp_path):
+    import plots
+
+    records = [{"t": t, "normal_force": np.array([t, 2.0 * t]), "slip": np.array([0.0, 0.1]),
+                "phi_obs": np.full(6, 0.5), "phi_pred": np.ones(6) if t % 2 else None,
+                "bias": None} for t in range(6)]
+    fig = plots.contact_timeline(records, str(tmp_path / "c.png"), "peg")
+    force, slip, phi, bias = fig.axes
+    np.testing.assert_array_equal(force.get_lines()[1].get_ydata(), 2.0 * np.arange(6))
+    pred = {line.get_label(): line.get_ydata() for line in phi.get_lines()}["predicted"]
+    np.testing.assert_allclose(pred[1::2], np.sqrt(6))
+    assert np.isnan(pred[::2]).all()  # no prediction at these steps: a gap, not a zero
+    assert not bias.get_lines() and "not recorded" in bias.texts[0].get_text()
+    _png(tmp_path / "c.png")
+
+
+def test_results_bars_show_wilson_intervals(tmp_path):
+    import plots
+    from eval import wilson
+
+    rows = [{"label": "full", "successes": 18, "trials": 50, "group": "peg"},
+            {"label": "rgb", "successes": 50, "trials": 50, "group": "peg"},
+            {"label": "full", "successes": 0, "trials": 20, "group": "sort"}]
+    fig = plots.results_bars(rows, str(tmp_path / "r.png"), "ablation")
+    ax = fig.axes[0]
+    from matplotlib.container import BarContainer, ErrorbarContainer
+
+    bars = next(c for c in ax.containers if isinstance(c, BarContainer))
+    errors = next(c for c in ax.containers if isinstance(c, ErrorbarContainer))
+    assert [b.get_height() for b in bars] == [0.36, 1.0, 0.0]
+    for segment, r in zip(errors.lines[2][0].get_segments(), rows):
+        np.testing.assert_allclose(segment[:, 1], wilson(r["successes"], r["trials"]))
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["peg", "sort"]
+    _png(tmp_path / "r.png")
+
+
+def test_eval_of_the_expert_writes_a_contact_timeline(workdir):
+    import eval as evaluate
+
+    assert evaluate.main(["--task", "peg", "--policy", "expert", "--trials", "1"]) == 0
+    _png(workdir / "runs" / "rollout-peg-expert-contact.png")

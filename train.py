@@ -23,7 +23,8 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from tactile_wam import Config, TactileWAM, normalize, tokenize, to_unit, vae_input
+from tactile_wam import (VARIANTS, Config, TactileWAM, normalize, tokenize, to_unit,
+                         vae_input)
 
 SEED = 42
 DATA_DIR = "data"
@@ -43,14 +44,41 @@ def log0(*args):
 
 
 def demos(task: str, episodes: int, seed: int, size: tuple) -> list:
-    """Expert demonstrations for `task`, collected once and cached under data/."""
+    """Expert demonstrations for `task`, collected once and cached under data/ (a collection
+    that was killed resumes where it stopped)."""
     import envs
 
     out = os.path.join(DATA_DIR, f"{task}-{episodes}ep-seed{seed}-{size[0]}x{size[1]}")
     paths = sorted(glob.glob(os.path.join(out, "*.npz")))
     if len(paths) != episodes:
         paths = envs.collect(task, episodes, seed, out, rgb_size=size, tactile_size=size)
-    return [dict(np.load(p)) for p in paths]
+    return [load_demo(p, task, size) for p in paths]
+
+
+def load_demo(path: str, task: str, size: tuple) -> dict:
+    """One demo .npz as a dict, checked to be whole and of `task` at `size` (H, W)."""
+    import envs
+
+    redo = (f"delete it (or its folder {os.path.dirname(path)}/) and run again to re-collect "
+            f"only what is missing")
+    try:
+        with np.load(path) as z:
+            ep = {k: z[k] for k in z.files}  # reads every array, so a truncated one fails here
+    except Exception as err:
+        raise ValueError(f"demo {path} is truncated or corrupt ({type(err).__name__}: {err}); "
+                         f"{redo}") from err
+    missing = {"rgb", "tactile", "state", "action", "instruction"} - set(ep)
+    if missing:
+        raise ValueError(f"demo {path} lacks the keys {sorted(missing)}; {redo}")
+    want = envs.TASKS[task].instruction
+    if str(ep["instruction"]) != want:
+        raise ValueError(f"demo {path} is not of task {task!r}: its instruction is "
+                         f"{str(ep['instruction'])!r}, {task!r}'s is {want!r}; {redo}")
+    for key in ("rgb", "tactile"):
+        if tuple(ep[key].shape[1:3]) != tuple(size):
+            raise ValueError(f"demo {path} has {key} frames of {ep[key].shape[1:3]} (H, W), the "
+                             f"run asks for {tuple(size)}; {redo}")
+    return ep
 
 
 class Windows:
@@ -271,29 +299,11 @@ def model_from_checkpoint(ckpt: dict, weights: str = "ema") -> TactileWAM:
     return model.eval()
 
 
-def plot_losses(history: list, path: str, keys=("loss", "video", "tactile", "action")):
-    """A log-scale loss curve as a PNG, drawn with OpenCV (no plotting dependency)."""
-    import cv2
+def plot_losses(history: list, path: str):
+    """loss.png: every loss term against the step on a log scale (plots.loss_curves)."""
+    import plots
 
-    w, h, pad = 640, 360, 40
-    img = np.full((h, w, 3), 255, np.uint8)
-    colours = [(40, 40, 40), (200, 90, 30), (40, 150, 40), (30, 30, 200)]
-    steps = np.array([r["step"] for r in history], dtype=float)
-    series = {k: np.log10(np.maximum([r.get(k, np.nan) for r in history], 1e-8)) for k in keys
-              if any(k in r for r in history)}
-    lo = min(np.nanmin(v) for v in series.values())
-    hi = max(np.nanmax(v) for v in series.values())
-    for i, (key, vals) in enumerate(series.items()):
-        x = pad + (steps - steps.min()) / max(1, np.ptp(steps)) * (w - 2 * pad)
-        y = h - pad - (vals - lo) / max(1e-6, hi - lo) * (h - 2 * pad)
-        pts = np.stack([x, y], 1)[np.isfinite(y)].astype(np.int32)
-        cv2.polylines(img, [pts], False, colours[i % 4], 1, cv2.LINE_AA)
-        cv2.putText(img, key, (w - 120, 20 + 16 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                    colours[i % 4], 1, cv2.LINE_AA)
-    cv2.putText(img, f"log10 loss {lo:.2f}..{hi:.2f} | step {int(steps.max())}", (pad, 20),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.rectangle(img, (pad, pad), (w - pad, h - pad), (180, 180, 180), 1)
-    cv2.imwrite(path, img)
+    plots.loss_curves(history, path)
 
 # ----------------------------------------------------------------------------- main
 
@@ -330,23 +340,60 @@ def parse_args(argv=None):
     return args
 
 
+# Config fields that have a command-line flag or a fixed source of their own.
+SET_ELSEWHERE = {"variant": "--variant", "grad_checkpoint": "the device (on on CUDA)"}
+
+
 def config_overrides(pairs: list) -> dict:
-    """['latent_channels=16', 'image_size=(64,128)'] -> typed Config overrides."""
+    """['latent_channels=16', 'image_size=(64,128)'] -> Config overrides, each of its field's
+    type: that of the field's default (an int where a float is expected is taken)."""
     import ast
     from dataclasses import fields
 
-    known = {f.name for f in fields(Config)}
+    defaults = {f.name: f.default for f in fields(Config)}
     out = {}
     for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or key not in known:
-            raise ValueError(f"--set takes FIELD=VALUE with FIELD one of {sorted(known)}, "
+        key, sep, text = pair.partition("=")
+        if not sep or key not in defaults:
+            raise ValueError(f"--set takes FIELD=VALUE with FIELD one of {sorted(defaults)}, "
                              f"got {pair!r}")
+        if key in SET_ELSEWHERE:
+            raise ValueError(f"--set {key}: {key} is set by {SET_ELSEWHERE[key]}")
         try:
-            out[key] = ast.literal_eval(value)
+            value = ast.literal_eval(text)
         except (ValueError, SyntaxError):
-            out[key] = value
+            value = text
+        out[key] = _typed_like(value, defaults[key], f"--set {pair}")
     return out
+
+
+def _typed_like(value, default, where: str):
+    """value as the type of `default`, or a ValueError naming `where` and the expected type."""
+    kind = type(default)
+    if kind is float and type(value) is int:
+        return float(value)
+    if kind is tuple and isinstance(value, (tuple, list)) and len(value) == len(default) and all(
+            type(v) is type(d) for v, d in zip(value, default)):
+        return tuple(value)
+    if kind is not tuple and type(value) is kind:  # type(), not isinstance: True is no int
+        return value
+    shape = f" of {len(default)} {type(default[0]).__name__}s" if kind is tuple else ""
+    raise ValueError(f"{where}: expected {kind.__name__}{shape} (the default is {default!r}), "
+                     f"got {value!r}")
+
+
+def check_args(args):
+    """Unknown tasks or variant fail before anything is collected or written."""
+    import envs
+
+    unknown = [t for t in args.tasks.split(",") if t not in envs.TASKS]
+    if unknown:
+        raise ValueError(f"--tasks {args.tasks!r}: unknown task(s) {unknown}; valid tasks: "
+                         f"{', '.join(sorted(envs.TASKS))} (comma-separated)")
+    if args.variant not in VARIANTS:
+        raise ValueError(f"--variant {args.variant!r} is unknown; valid variants: "
+                         f"{', '.join(sorted(VARIANTS))}")
+    config_overrides(args.set)
 
 
 def setup_distributed(device: str):
@@ -363,6 +410,7 @@ def setup_distributed(device: str):
 
 def main(argv=None):
     args = parse_args(argv)
+    check_args(args)
     rank, world, device = setup_distributed(args.device)
     if args.batch_size % world:
         raise ValueError(f"--batch-size {args.batch_size} must divide by the {world} processes")
