@@ -13,6 +13,7 @@ Figures for the whole default run (wall time, peak memory) come from timing the 
 """
 
 import argparse
+import glob
 import os
 import statistics
 import time
@@ -176,11 +177,13 @@ def random_episodes(episodes, tasks=None) -> dict:
 
 
 def collect_time(task, episodes, out):
+    # collect skips episodes already on disk, so only the new ones are timed.
+    before = len(glob.glob(os.path.join(out, f"{task}_*.npz")))
     t0 = time.perf_counter()
     paths = envs.collect(task, episodes, 0, out)
     ok = sum(bool(np.load(p)["success"]) for p in paths)
-    print(f"collected {len(paths)} {task} demos in {time.perf_counter() - t0:.1f} s, "
-          f"{ok} successful, in {out}")
+    print(f"collected {len(paths) - before} {task} demos in {time.perf_counter() - t0:.1f} s "
+          f"({before} were already in {out}); {ok} of {len(paths)} successful")
 
 
 # ----------------------------------------------------------------------------- pictures
