@@ -15,8 +15,9 @@ Conventions (all tasks)
           depth (2, TAXELS, TAXELS) m, success bool.
   timing  every task: CONTROL_HZ = 10 control steps (= video and tactile frames) per second,
           SUBSTEPS physics steps of TIMESTEP_S each; env.max_steps bounds an episode.
-  API     make(name, **options) -> env; env.reset(seed=None, options=None) -> (obs, info)
-          (options is accepted for Gymnasium compatibility and unused);
+  API     make(name, **options) -> env, a gymnasium.Env; gymnasium.make("TactileWAM/<name>-v0",
+          **options) builds it inside Gymnasium's checking wrappers.
+          env.reset(seed=None, options=None) -> (obs, info) (options is unused);
           env.step(action) -> (obs, reward, terminated, truncated, info), reward = success,
           terminated on success. The same seed replays the same episode bit for bit.
 
