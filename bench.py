@@ -4,15 +4,16 @@
     python bench.py model --repeats 50
     python bench.py table  [--seeds 50]        # expert / tactile-blind success per task
     python bench.py env-speed [--steps 300]    # control steps/s, tiny and 320x160
-    python bench.py random [--episodes 200]    # random actions: no NaN, warnings, runaways
+    python bench.py random [--episodes 1000]   # random actions: NaN, warnings, forces
     python bench.py collect --task peg [--episodes 100]   # demo collection time
-    python bench.py video --task peg [--out media]        # MP4 + PNG strip of an expert run
+    python bench.py video --task peg [--out media]        # MP4, PNG strip, contact PNG
 
 Figures for the whole default run (wall time, peak memory) come from timing the run itself:
     /usr/bin/time -v python train.py --tiny     # 'Maximum resident set size'
 """
 
 import argparse
+import glob
 import os
 import statistics
 import time
@@ -137,79 +138,82 @@ def speed(steps):
             print(f"{name:8s} rgb+tactile {size[0]}x{size[1]}: {rate:6.0f} steps/s")
 
 
-def random_episodes(episodes):
-    for name in envs.TASKS:
+def random_episodes(episodes, tasks=None) -> dict:
+    """Random actions on every task: counts the episodes with a NaN, a MuJoCo warning, a pad
+    force above RUNAWAY_N or an observation outside the observation space (all of them "bad");
+    prints one line per task and returns {task: counts, steps and peak pad force in N}."""
+    report = {}
+    for name in tasks or envs.TASKS:
         env = envs.make(name)
         rng = np.random.default_rng(0)
-        bad, peak, steps = 0, 0.0, 0
+        counts = dict.fromkeys(("nan", "warning", "runaway", "outside", "bad"), 0)
+        peak, steps = 0.0, 0
         for seed in range(episodes):
             env.reset(seed=seed)
-            for _ in range(env.max_steps):
+            flags, done = set(), False
+            while not done:
                 obs, _, term, trunc, info = env.step(rng.uniform(-1, 1, 7))
-                steps += 1
-                peak = max(peak, float(info["normal_force"].max()))
-                finite = np.isfinite(env.data.qpos).all() and np.isfinite(obs["state"]).all()
-                if not finite or info["normal_force"].max() > RUNAWAY_N:
-                    bad += 1
-                    break
-                if term or trunc:
-                    break
-            warnings = sum(w.number for w in env.data.warning)
-            bad += warnings > 0
-        print(f"{name:8s} {episodes} random episodes, {steps} steps: {bad} bad "
-              f"(NaN, MuJoCo warning or force > {RUNAWAY_N:.0f} N); peak pad force {peak:.1f} N")
+                steps, force = steps + 1, float(info["normal_force"].max())
+                peak = max(peak, force)
+                if not (np.isfinite(env.data.qpos).all() and np.isfinite(obs["state"]).all()):
+                    flags.add("nan")
+                if force > RUNAWAY_N:
+                    flags.add("runaway")
+                if obs not in env.observation_space:
+                    flags.add("outside")
+                done = term or trunc or "nan" in flags
+            if sum(w.number for w in env.data.warning):  # mj_resetData clears the counters
+                flags.add("warning")
+            for flag in flags:
+                counts[flag] += 1
+            counts["bad"] += bool(flags)
+        env.close()
+        print(f"{name:8s} {episodes} random episodes, {steps} steps: {counts['bad']} bad "
+              f"({counts['nan']} NaN, {counts['warning']} MuJoCo warning, {counts['runaway']} "
+              f"force > {RUNAWAY_N:.0f} N, {counts['outside']} outside the observation space); "
+              f"peak pad force {peak:.1f} N", flush=True)
+        report[name] = {**counts, "episodes": episodes, "steps": steps, "peak_n": peak}
+    return report
 
 
 def collect_time(task, episodes, out):
+    # collect skips episodes already on disk, so only the new ones are timed.
+    before = len(glob.glob(os.path.join(out, f"{task}_*.npz")))
     t0 = time.perf_counter()
     paths = envs.collect(task, episodes, 0, out)
     ok = sum(bool(np.load(p)["success"]) for p in paths)
-    print(f"collected {len(paths)} {task} demos in {time.perf_counter() - t0:.1f} s, "
-          f"{ok} successful, in {out}")
+    print(f"collected {len(paths) - before} {task} demos in {time.perf_counter() - t0:.1f} s "
+          f"({before} were already in {out}); {ok} of {len(paths)} successful")
 
 
 # ----------------------------------------------------------------------------- pictures
 
 
-def plot_contact(infos, width, height, cursor=None):
-    """Normal force and slip of both pads over time, drawn with cv2 (no matplotlib)."""
-    img = np.full((height, width, 3), 255, np.uint8)
-    force = np.array([i["normal_force"] for i in infos])  # (T, 2)
-    slip = np.array([i["slip"] for i in infos])  # (T, 2)
-    pad = 40
-    x = pad + np.arange(len(infos)) * (width - 2 * pad) / max(1, len(infos) - 1)
-    half = (height - 30) // 2
-    panels = (("normal force [N]", force, 20), ("slip [m/s]", slip, 20 + half))
-    for label, series, top in panels:
-        peak = max(series.max(), 1e-6)
-        cv2.rectangle(img, (pad, top), (width - pad, top + half - 15), (200, 200, 200), 1)
-        cv2.putText(img, f"{label}  max {peak:.3g}", (pad + 4, top + 12),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-        for k, colour in ((0, (200, 60, 30)), (1, (30, 90, 200))):  # left red, right blue
-            y = top + half - 15 - series[:, k] / peak * (half - 30)
-            pts = np.stack([x, y], 1).round().astype(np.int32)
-            cv2.polylines(img, [pts], False, colour, 1, cv2.LINE_AA)
-    cv2.putText(img, "left pad", (width - pad - 140, height - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
-                (200, 60, 30), 1, cv2.LINE_AA)
-    cv2.putText(img, "right pad", (width - pad - 70, height - 8), cv2.FONT_HERSHEY_SIMPLEX,
-                0.4, (30, 90, 200), 1, cv2.LINE_AA)
-    if cursor is not None:
-        cx = int(round(x[cursor]))
-        cv2.line(img, (cx, 15), (cx, height - 20), (0, 0, 0), 1)
-    return img
-
-
 def pictures(task, out, seed=0, columns=6):
-    """MP4 of an expert episode at the paper's resolution, and a PNG strip of some frames."""
+    """An expert episode at the paper's resolution: an MP4 of the views and pads (2x) above its
+    contact timeline with a moving cursor, the timeline as a PNG, and a PNG strip of frames."""
+    import eval as evaluate
+    import plots
+
     os.makedirs(out, exist_ok=True)
     env = envs.make(task, rgb_size=PAPER_SIZE, tactile_size=PAPER_SIZE)
     success, steps, frames = rollout(env, seed)
-    infos = [info for _, info in frames]
-    width = PAPER_SIZE[1]
+    records = [evaluate.contact_record(t, info, frames[max(t - 1, 0)][0], obs)
+               for t, (obs, info) in enumerate(frames)]
+    path_plot = os.path.join(out, f"{task}_expert_contact.png")
+    width = 2 * PAPER_SIZE[1]
+    fig = plots.contact_timeline(records, path_plot, f"{task}: expert, seed {seed}",
+                                 size_px=(width, 560), dpi=80)
+    panel = plots.to_rgb(fig)
+    cursor_x = fig.axes[-1].transData.transform([(t, 0) for t in range(len(frames))])[:, 0]
     path_mp4 = os.path.join(out, f"{task}_expert.mp4")
     video = None
     for t, (obs, _) in enumerate(frames):
-        frame = np.concatenate([obs["rgb"], obs["tactile"], plot_contact(infos, width, 160, t)])
+        plot = panel.copy()
+        cv2.line(plot, (int(round(cursor_x[t])), 0), (int(round(cursor_x[t])), len(plot) - 1),
+                 (0, 0, 0), 1)
+        views = np.concatenate([obs["rgb"], obs["tactile"]]).repeat(2, axis=0).repeat(2, axis=1)
+        frame = np.concatenate([views, plot])
         if video is None:
             video = cv2.VideoWriter(path_mp4, cv2.VideoWriter_fourcc(*"mp4v"), envs.CONTROL_HZ,
                                     (frame.shape[1], frame.shape[0]))
@@ -224,14 +228,14 @@ def pictures(task, out, seed=0, columns=6):
                     cv2.LINE_AA)
         cols.append(col)
     strip = np.concatenate(cols, axis=1)
-    plot = plot_contact(infos, strip.shape[1], 200)
     title = np.full((24, strip.shape[1], 3), 255, np.uint8)
     cv2.putText(title, f"{task}: '{env.instruction}'  success={success}  steps={steps}  "
                 "(rows: [front | wrist] camera, [left | right] tactile pad)", (6, 17),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     path_png = os.path.join(out, f"{task}_expert.png")
-    cv2.imwrite(path_png, cv2.cvtColor(np.concatenate([title, strip, plot]), cv2.COLOR_RGB2BGR))
-    print(f"wrote {path_mp4} ({len(frames)} frames) and {path_png}; success={success}")
+    cv2.imwrite(path_png, cv2.cvtColor(np.concatenate([title, strip]), cv2.COLOR_RGB2BGR))
+    print(f"wrote {path_mp4} ({len(frames)} frames), {path_png} and {path_plot}; "
+          f"success={success}")
 
 
 def main(argv=None):
@@ -253,7 +257,7 @@ def main(argv=None):
     elif a.command == "env-speed":
         speed(a.steps)
     elif a.command == "random":
-        random_episodes(a.episodes or 200)
+        random_episodes(a.episodes or 1000)
     elif a.command == "collect":
         collect_time(a.task, a.episodes or 100, os.path.join(a.out, f"demos_{a.task}"))
     else:
