@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from proxy import phi
 from tactile_wam import RUN_DIR, load_checkpoint, model_from_checkpoint, normalize, tokenize
 
 EVAL_SEED_BASE = 7_000_000  # trial i resets with seed EVAL_SEED_BASE + i; demos never use these
@@ -84,11 +85,22 @@ class WAMPolicy:
         self.generator = torch.Generator().manual_seed(seed)
         self.predicted = None  # decoded (rgb, tactile) frames of the current block, for videos
         self.bias = 0.0  # the touch bias b of the current block
+        self.phi_pred = None  # Phi of the decoded predicted touch, one row per control step
 
     def __call__(self, obs: dict) -> np.ndarray:
+        """One trial alone: observe, replan when the queue is empty, act."""
+        self.observe(obs)
+        if self.needs_plan():
+            plan_together([self])
+        return self.act()
+
+    def observe(self, obs: dict):
         self.obs.append(obs)
-        if not self.queue:
-            self.plan()
+
+    def needs_plan(self) -> bool:
+        return not self.queue
+
+    def act(self) -> np.ndarray:
         return self.queue.pop(0)
 
     def context(self) -> tuple:
@@ -108,15 +120,14 @@ class WAMPolicy:
             "text_tokens": self.text,
         }
 
-    def plan(self):
-        block, ctx = self.context()
-        out = self.model.sample(ctx, block, steps=self.steps, use_cache=self.use_cache,
-                                generator=self.generator)
-        actions = out["action"][0, : self.execute, :7].clamp(-1, 1).numpy()
+    def take(self, out: dict, row: int, ctx: dict):
+        """Queue the first `execute` actions of row `row` of a (batched) sample() output."""
+        actions = out["action"][row, : self.execute, :7].clamp(-1, 1).numpy()
         self.queue = list(actions.astype(np.float32))
-        self.planned_at, self.bias = len(self.obs) - 1, float(out["bias"][0])
+        self.planned_at, self.bias = len(self.obs) - 1, float(out["bias"][row])
         if self.decode:
-            self.predicted = self._decode(ctx, out)
+            self.predicted = self._decode(ctx, {k: None if v is None else v[row : row + 1]
+                                                for k, v in out.items()})
 
     @torch.no_grad()
     def _decode(self, ctx, out) -> list:
@@ -130,7 +141,32 @@ class WAMPolicy:
             dec = m.vae.decode(torch.cat([past, out[key]], dim=2))[0, :, -cfg.frames_per_block:]
             img = ((dec.clamp(-1, 1) + 1) * 127.5).round().byte().permute(1, 2, 3, 0).numpy()
             frames.append(np.repeat(img, self.stride, axis=0))
+        if out["tactile"] is not None:  # Phi-hat of each predicted step against the one before
+            unit = torch.from_numpy(frames[1]).permute(0, 3, 1, 2).double() / 255
+            first = torch.from_numpy(self.obs[-1]["tactile"]).permute(2, 0, 1).double() / 255
+            self.phi_pred = phi(torch.cat([first[None], unit[:-1]]), unit).numpy()
         return frames
+
+
+def plan_together(policies: list):
+    """One batched model call per window length for every policy that must replan.
+
+    Each trial draws its noise from its own generator, so a trial plans exactly as it would
+    alone, whichever trials share its call.
+    """
+    groups = {}
+    for policy in policies:
+        block, ctx = policy.context()
+        groups.setdefault(block, []).append((policy, ctx))
+    for block, members in groups.items():
+        first = members[0][0]
+        model = first.model
+        ctx = {k: torch.cat([c[k] for _, c in members]) for k in members[0][1]}
+        noise = [model.draw_sample_noise(1, p.generator) for p, _ in members]
+        noise = {k: torch.cat([n[k] for n in noise]) for k in noise[0]}
+        out = model.sample(ctx, block, steps=first.steps, use_cache=first.use_cache, noise=noise)
+        for row, (policy, c) in enumerate(members):
+            policy.take(out, row, c)
 
 
 def check_trained_on(ckpt: dict, path: str, task: str):
@@ -145,8 +181,6 @@ def check_trained_on(ckpt: dict, path: str, task: str):
 def contact_record(t: int, info: dict, prev_obs: dict, obs: dict, phi_pred=None,
                    bias=None) -> dict:
     """One control step for plots.contact_timeline; phi_obs is Phi of the last two frames."""
-    from proxy import phi
-
     def unit(img):
         return torch.from_numpy(np.moveaxis(img, -1, 0)).double() / 255.0  # (3, H, W)
 
@@ -180,46 +214,88 @@ def tile(obs: dict, predicted, step: int, scale: int = 4) -> np.ndarray:
     return cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)
 
 
+class StepPolicy:
+    """An expert or random policy behind the face the lockstep loop uses (observe, act)."""
+
+    def __init__(self, fn):
+        self.fn, self.action = fn, None
+
+    def observe(self, obs: dict):
+        self.action = self.fn(obs)
+
+    def needs_plan(self) -> bool:
+        return False
+
+    def act(self) -> np.ndarray:
+        return self.action
+
+
 def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execute=None,
-               steps=None, video_path=None, size=(32, 64), seed_base=EVAL_SEED_BASE) -> list:
-    """Run `trials` episodes on seeds seed_base + i; returns per-trial outcome dicts."""
+               steps=None, video_path=None, size=(32, 64), seed_base=EVAL_SEED_BASE,
+               parallel: int = 10) -> list:
+    """Run `trials` episodes on seeds seed_base + i; returns per-trial outcome dicts.
+
+    `parallel` environments run in lockstep; at each control step every model trial that must
+    replan joins one batched model call. A finished trial's environment takes the next seed.
+    Per-trial outcomes do not depend on `parallel` (tested).
+    """
     import cv2
 
     import envs
 
-    env = envs.make(task, dim=dim, rgb_size=size, tactile_size=size)
-    wam = WAMPolicy(model, env.instruction, execute, steps) if policy == "model" else None
-    results, writer, records = [], None, []
-    for i in tqdm(range(trials), desc=f"eval {task} {policy}", leave=False):
-        seed = seed_base + i
-        obs, info = env.reset(seed=seed)
-        # Expert and random rollouts; a model's timeline also needs its Phi-hat and bias.
-        timeline = i == 0 and video_path is not None and wam is None
-        if timeline:
-            records.append(contact_record(0, info, obs, obs))
+    slots = [envs.make(task, dim=dim, rgb_size=size, tactile_size=size)
+             for _ in range(max(1, min(parallel, trials)))]
+    instruction = slots[0].instruction
+    results, writer, records = {}, None, []
+    queue, active = list(range(trials)), []
+    bar = tqdm(total=trials, desc=f"eval {task} {policy}", leave=False)
+
+    def start(env):
+        i = queue.pop(0)
+        obs, info = env.reset(seed=seed_base + i)
         if policy == "model":
-            wam.reset(seed)
-            wam.decode = video_path is not None and i == 0
-            act = wam
-        elif policy == "expert":
-            act = envs.expert_policy(env)
+            act = WAMPolicy(model, instruction, execute, steps)
+            act.reset(seed_base + i)
+            act.decode = video_path is not None and i == 0
         else:
-            act = random_policy(seed)
-        done, t = False, 0
-        while not done:
-            a = act(obs)
-            if i == 0 and video_path:
-                if writer is None:
-                    h, w = tile(obs, wam.predicted if wam else None, 0).shape[:2]
-                    writer = cv2.VideoWriter(video_path, cv2.VideoWriter_fourcc(*"mp4v"),
-                                             env.control_hz, (w, h))
+            fn = envs.expert_policy(env) if policy == "expert" else random_policy(seed_base + i)
+            act = StepPolicy(fn)
+        if i == 0 and video_path:
+            records.append(contact_record(0, info, obs, obs))
+        return {"i": i, "env": env, "policy": act, "obs": obs, "t": 0}
+
+    for env in slots:
+        if queue:
+            active.append(start(env))
+    while active:
+        for trial in active:
+            trial["policy"].observe(trial["obs"])
+        plan_together([tr["policy"] for tr in active if tr["policy"].needs_plan()])
+        for trial in list(active):
+            act, obs = trial["policy"], trial["obs"]
+            wam = act if isinstance(act, WAMPolicy) else None
+            if trial["i"] == 0 and video_path:
                 since = len(wam.obs) - 1 - wam.planned_at if wam else 0
-                writer.write(tile(obs, wam.predicted if wam else None, since))
-            prev, (obs, _, terminated, truncated, info) = obs, env.step(a)
-            done, t = terminated or truncated, t + 1
-            if timeline:
-                records.append(contact_record(t, info, prev, obs))
-        results.append({"seed": seed, "success": bool(info["success"]), "steps": t})
+                frame = tile(obs, wam.predicted if wam else None, since)
+                if writer is None:
+                    writer = cv2.VideoWriter(video_path, cv2.VideoWriter_fourcc(*"mp4v"),
+                                             envs.CONTROL_HZ, frame.shape[1::-1])
+                writer.write(frame)
+            obs, _, terminated, truncated, info = trial["env"].step(act.act())
+            trial["t"] += 1
+            if trial["i"] == 0 and video_path:
+                phi_pred = wam.phi_pred[since] if wam and wam.phi_pred is not None else None
+                records.append(contact_record(trial["t"], info, trial["obs"], obs, phi_pred,
+                                              wam.bias if wam else None))
+            trial["obs"] = obs
+            if terminated or truncated:
+                results[trial["i"]] = {"seed": seed_base + trial["i"],
+                                       "success": bool(info["success"]), "steps": trial["t"]}
+                bar.update(1)
+                active.remove(trial)
+                if queue:
+                    active.append(start(trial["env"]))
+    bar.close()
     if writer is not None:
         writer.release()
     if records:
@@ -227,8 +303,9 @@ def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execu
 
         plots.contact_timeline(records, video_path.replace(".mp4", "-contact.png"),
                                f"{task}: {policy}, seed {seed_base}")
-    env.close()
-    return results
+    for env in slots:
+        env.close()
+    return [results[i] for i in range(trials)]
 
 
 def main(argv=None):
@@ -245,6 +322,8 @@ def main(argv=None):
                    help="raw weights or their EMA; raw won on the validation seeds (README)")
     p.add_argument("--out", help="JSON path (default: beside the checkpoint, or runs/)")
     p.add_argument("--no-video", action="store_true")
+    p.add_argument("--parallel", type=int, default=10,
+                   help="environments run in lockstep, one batched model call per step")
     p.add_argument("--validation", action="store_true",
                    help=f"seeds {VALIDATION_SEED_BASE} + i instead of the evaluation seeds")
     args = p.parse_args(argv)
@@ -280,7 +359,7 @@ def main(argv=None):
     video = None if args.no_video else os.path.join(out_dir, f"rollout-{suffix}.mp4")
     os.makedirs(out_dir, exist_ok=True)
     results = run_trials(args.task, args.policy, args.trials, args.dim, model, args.execute,
-                         args.steps, video, size, seed_base)
+                         args.steps, video, size, seed_base, args.parallel)
     k, n = sum(r["success"] for r in results), len(results)
     lo, hi = wilson(k, n)
     line = f"{args.task}: {k}/{n} ({100 * k / n:.0f}%, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%)"

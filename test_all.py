@@ -990,11 +990,52 @@ def test_policy_window_ends_now_and_keeps_the_past():
         assert ctx["tactile_prev"][0, 0, 0, 0] == max(steps[0] - span, 0)
     calls = []
     policy.reset(0)
-    policy.plan = lambda: (calls.append(len(policy.obs) - 1),
-                           setattr(policy, "queue", [np.zeros(7)] * policy.execute))
+    real = policy.take
+    policy.take = lambda out, row, ctx: (calls.append(len(policy.obs) - 1),
+                                         real(out, row, ctx))
     for now in range(8):
         policy({"rgb": frame, "tactile": frame, "state": np.zeros(8, np.float32)})
     assert calls == [0, 2, 4, 6]  # replans after each executed prefix of 2
+
+
+def test_lockstep_evaluation_matches_one_trial_at_a_time():
+    from eval import run_trials
+
+    model = _perturb(TactileWAM(Config.preset("tiny")), scale=0.3).eval()
+    one = run_trials("peg", "model", 4, False, model, execute=2, steps=2, parallel=1)
+    many = run_trials("peg", "model", 4, False, model, execute=2, steps=2, parallel=3)
+    assert one == many
+    assert [r["seed"] for r in one] == [7_000_000 + i for i in range(4)]
+    expert = [run_trials("peg", "expert", 5, False, parallel=n) for n in (1, 3)]
+    assert expert[0] == expert[1] and len({r["steps"] for r in expert[0]}) > 1
+
+
+def test_a_batched_plan_equals_planning_alone():
+    from eval import WAMPolicy, plan_together
+
+    cfg = Config.preset("tiny")
+    model = _perturb(TactileWAM(cfg), scale=0.3).eval()
+    batch = example_batch(cfg, batch_size=3)
+
+    def policies(n_obs):
+        out = []
+        for i in range(3):
+            p = WAMPolicy(model, "insert the peg", execute=3)
+            p.reset(100 + i)
+            for s in range(n_obs[i]):
+                img = batch["video"][i, min(s, cfg.frames - 1)].permute(1, 2, 0).numpy()
+                p.observe({"rgb": img, "tactile": img, "state": np.zeros(8, np.float32)})
+            out.append(p)
+        return out
+
+    n_obs = [1, 6, 6]  # windows of one and of two blocks share the call
+    together, alone = policies(n_obs), policies(n_obs)
+    plan_together(together)
+    for p in alone:
+        plan_together([p])
+    for a, b in zip(together, alone):
+        assert len(a.queue) == 3
+        assert all(np.array_equal(x, y) for x, y in zip(a.queue, b.queue))
 
 
 @pytest.mark.parametrize("wrapper, port", [("ddp", 29533), ("fsdp", 29534)])
