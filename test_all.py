@@ -854,6 +854,7 @@ def test_end_to_end_smoke(workdir):
     assert evaluate.main(["--task", "peg", "--trials", "1", "--steps", "1"]) == 0
     result = json.loads((run / "eval-peg-raw.json").read_text())
     assert result["trials"] == 1 and (run / "rollout-peg-raw.mp4").stat().st_size > 0
+    assert (run / "rollout-peg-raw-contact.png").stat().st_size > 0  # with Phi-hat and bias
 
 
 def test_resume_gives_the_same_losses(workdir):
