@@ -7,6 +7,8 @@
     python bench.py random [--episodes 200]    # random actions: no NaN, warnings, runaways
     python bench.py collect --task peg [--episodes 100]   # demo collection time
     python bench.py video --task peg [--out media]        # MP4 + PNG strip of an expert run
+    python bench.py certificate [--tasks peg,lift] [--episodes 200] [--seeds 50]
+                                               # what camera, state and touch reveal, per task
 
 Figures for the whole default run (wall time, peak memory) come from timing the run itself:
     /usr/bin/time -v python train.py --tiny     # 'Maximum resident set size'
@@ -168,6 +170,139 @@ def collect_time(task, episodes, out):
           f"{ok} successful, in {out}")
 
 
+# ----------------------------------------------------------------------------- certificate
+CERT_EPISODES = 200  # probe episodes per task (the issue asks for at least 200)
+CERT_SEED = 10_000  # probe episodes use reset seeds CERT_SEED + i, apart from the table's 0..49
+CERT_FOLDS = 5
+RIDGE_ALPHAS = np.logspace(-3, 3, 13)  # ridge strengths, relative to the kernel's mean diagonal
+MODALITIES = ("camera", "state", "touch")
+PROBES = ("ridge", "rbf")
+
+
+def _modality(obs, env):
+    """The flat feature vector of each observation stream."""
+    return {"camera": obs["rgb"].reshape(-1), "state": obs["state"][env.state_mask],
+            "touch": obs["tactile"].reshape(-1)}
+
+
+def blind_rollouts(task, episodes, seed=CERT_SEED):
+    """Tactile-blind expert episodes, whose actions do not depend on the hidden answer.
+
+    Returns ({modality: (T, N, D) float32}, hidden (N, V), hidden names, categorical flags); an
+    episode that ends before step T - 1 repeats its last observation."""
+    env = envs.make(task)
+    steps = env.max_steps + 1
+    feats, hidden = {m: [] for m in MODALITIES}, []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        hidden.append(env.hidden())
+        policy = envs.expert_policy(env, blind=True)
+        seq = [_modality(obs, env)]
+        done = False
+        while not done:
+            obs, _, terminated, truncated, _ = env.step(policy(obs))
+            done = terminated or truncated
+            seq.append(_modality(obs, env))
+        seq += [seq[-1]] * (steps - len(seq))
+        for m in MODALITIES:
+            feats[m].append(np.stack([f[m] for f in seq]))
+    env.close()
+    feats = {m: np.stack(v, axis=1).astype(np.float32) for m, v in feats.items()}  # (T, N, D)
+    names = list(hidden[0])
+    categorical = [isinstance(hidden[0][k], (int, np.integer)) for k in names]
+    return feats, np.array([[h[k] for k in names] for h in hidden], float), names, categorical
+
+
+def _kernels(x):
+    """Linear and RBF kernels of standardised features (statistics over all episodes: no labels
+    are used). x: (N, D) -> {probe: (N, N)}."""
+    std = x.std(0)
+    z = (x - x.mean(0)) / np.where(std > 1e-8, std, 1.0)
+    lin = z @ z.T / z.shape[1]
+    sq = np.diag(lin)
+    d2 = np.maximum(sq[:, None] + sq[None] - 2 * lin, 0)
+    scale = np.median(d2[d2 > 0]) if (d2 > 0).any() else 1.0  # median heuristic bandwidth
+    return {"ridge": lin, "rbf": np.exp(-d2 / scale)}
+
+
+def kernel_ridge_r2(k, y, folds=CERT_FOLDS):
+    """Pooled out-of-fold R^2 of kernel ridge regression, y (N, V) -> (V,).
+
+    Dual closed form, (K + alpha I)^-1 on centred targets; alpha is chosen in each training
+    fold by its exact leave-one-out error (an inner cross-validation). A linear kernel of
+    standardised pixels is the ridge probe on raw pixels."""
+    n = len(y)
+    pred = np.zeros_like(y)
+    for f in range(folds):
+        test = np.arange(n) % folds == f
+        tr = ~test
+        ktr, ytr = k[np.ix_(tr, tr)], y[tr]
+        mean = ytr.mean(0)
+        evals, evecs = np.linalg.eigh(ktr)
+        best = None
+        for alpha in RIDGE_ALPHAS * max(np.mean(np.diag(ktr)), 1e-12):
+            # hat matrix H = K (K + alpha I)^-1 in the eigenbasis; LOO residual r / (1 - H_ii)
+            shrink = evals / (evals + alpha)
+            h = (evecs * shrink) @ evecs.T
+            loo = ((ytr - mean) - h @ (ytr - mean)) / (1 - np.diag(h))[:, None]
+            err = np.mean(loo ** 2)
+            if best is None or err < best[0]:
+                best = (err, alpha)
+        coef = np.linalg.solve(ktr + best[1] * np.eye(tr.sum()), ytr - mean)
+        pred[test] = k[np.ix_(test, tr)] @ coef + mean
+    sst = ((y - y.mean(0)) ** 2).sum(0)
+    return 1 - ((y - pred) ** 2).sum(0) / np.maximum(sst, 1e-12)
+
+
+def probe_table(feats, hidden, categorical):
+    """Best-time-step R^2 per (modality, probe, variable). A category becomes its one-hot
+    columns and reports their mean R^2. Returns {(modality, probe): (V,) R^2}."""
+    targets = []
+    for v, cat in enumerate(categorical):
+        col = hidden[:, v]
+        targets.append((col[:, None] == np.unique(col)[None]).astype(float) if cat
+                       else col[:, None])
+    out = {}
+    for m in MODALITIES:
+        scores = np.full((len(PROBES), len(targets)), -np.inf)
+        for x in feats[m]:  # one time step: (N, D)
+            kernels = _kernels(x)
+            for p, probe in enumerate(PROBES):
+                r2 = [kernel_ridge_r2(kernels[probe], y).mean() for y in targets]
+                scores[p] = np.maximum(scores[p], r2)
+        for p, probe in enumerate(PROBES):
+            out[m, probe] = scores[p]
+    return out
+
+
+def success_rate(task, seeds, blind):
+    env = envs.make(task)
+    ok = sum(rollout(env, seed, blind)[0] for seed in range(seeds))
+    env.close()
+    return ok
+
+
+def certificate(tasks, episodes, seeds):
+    """Per task and hidden variable: best-step probe R^2 from camera, state and touch along
+    tactile-blind expert rollouts; expert and blind success on the table's seeds."""
+    print(f"R^2 of 5-fold cross-validated probes, best time step, {episodes} tactile-blind "
+          f"episodes per task (seeds {CERT_SEED}..); ridge = linear on standardised raw "
+          f"pixels/state, rbf = RBF kernel ridge; success on seeds 0..{seeds - 1}")
+    print(f"{'task':7s} {'touch?':6s} {'variable':9s} " + " ".join(
+        f"{m + ' ' + p:>12s}" for m in MODALITIES for p in PROBES) + f" {'expert':>7s} {'blind':>7s}")
+    for task in tasks:
+        t0 = time.perf_counter()
+        feats, hidden, names, categorical = blind_rollouts(task, episodes)
+        table = probe_table(feats, hidden, categorical) if names else {}
+        expert, blind = success_rate(task, seeds, False), success_rate(task, seeds, True)
+        touch = "yes" if envs.TASKS[task].needs_touch else "no"
+        for v, name in enumerate(names or ["(none)"]):
+            cells = " ".join(f"{table[m, p][v]:12.2f}" if names else f"{'':12s}"
+                             for m in MODALITIES for p in PROBES)
+            print(f"{task:7s} {touch:6s} {name:9s} {cells} {expert:4d}/{seeds} {blind:4d}/{seeds}")
+        print(f"        ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+
 # ----------------------------------------------------------------------------- pictures
 
 
@@ -237,10 +372,12 @@ def pictures(task, out, seed=0, columns=6):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("command", nargs="?", default="model",
-                   choices=("model", "table", "env-speed", "random", "collect", "video"))
+                   choices=("model", "table", "env-speed", "random", "collect", "video",
+                            "certificate"))
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--task", default="peg", choices=sorted(envs.TASKS))
+    p.add_argument("--tasks", default=None, help="certificate: comma-separated (default: all)")
     p.add_argument("--seeds", type=int, default=50)
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--episodes", type=int, default=None)
@@ -254,6 +391,9 @@ def main(argv=None):
         speed(a.steps)
     elif a.command == "random":
         random_episodes(a.episodes or 200)
+    elif a.command == "certificate":
+        tasks = a.tasks.split(",") if a.tasks else list(envs.TASKS)
+        certificate(tasks, a.episodes or CERT_EPISODES, a.seeds)
     elif a.command == "collect":
         collect_time(a.task, a.episodes or 100, os.path.join(a.out, f"demos_{a.task}"))
     else:

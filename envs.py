@@ -61,7 +61,10 @@ FINGER_KP = 300.0  # N/m: the grip force per metre of finger overlap
 TAXELS = 20  # taxel grid per pad (TAXELS x TAXELS)
 DEPTH_REF_M = 0.002  # depth that maps to the full imprint height in the image
 SHEAR_MAX_M = 0.002  # markers saturate here: beyond it the gel slips instead of stretching
+GEL_SHEAR_M_PER_N = 0.001  # marker shift per newton of tangential load (the gel's compliance)
 CONTACT_N = 0.05  # a pad is in contact above this normal force
+GEL_SOLIMP = "0.2 0.95 0.004"  # wide: penetration grows with force (a deeper imprint)
+GUARD_X_M = 0.026  # the finger guard's plane, in front of the widest in-hand offset
 OBJ_ARMATURE = 5e-5  # kg m^2 on a picked object's free joint: keeps light boxes stable
 WORKSPACE_M = np.array([[-0.2, -0.2, 0.012], [0.2, 0.2, 0.3]])  # TCP target limits
 
@@ -86,7 +89,7 @@ def _header_xml(dim):
   <geom friction="0.8 0.01 0.001" solref="0.01 1"/>
   <default class="pad">
     <!-- wide solimp: penetration grows with force, so a harder press leaves a deeper imprint -->
-    <geom friction="1.2 0.02 0.001" condim="4" solimp="0.2 0.95 0.004" solref="0.01 1"
+    <geom friction="1.2 0.02 0.001" condim="4" solimp="{GEL_SOLIMP}" solref="0.01 1"
           rgba="0.85 0.85 0.8 1"/>
   </default>
 </default>
@@ -135,6 +138,10 @@ def _gripper_xml():
         <geom name="palm" type="box" pos="0 0 0.07" size="0.02 0.06 0.008" mass="0.3"
               rgba="0.3 0.3 0.35 1"/>
         <camera name="wrist" pos="0.07 0 0.08" xyaxes="0 1 0 -0.12 0 0.07" fovy="70"/>
+        <!-- Finger guard: hides the grasped part from the wrist camera as a finger housing
+             would (the socket or table around it stays in view); visual only. -->
+        <geom name="guard" type="box" pos="{GUARD_X_M} 0 0.022" size="0.002 0.014 0.037"
+              contype="0" conaffinity="0" mass="0" rgba="0.3 0.3 0.35 1"/>
         {_finger_xml("left", 1)}
         {_finger_xml("right", -1)}
       </body>
@@ -184,11 +191,12 @@ def box_xml(name, pos, size, rgba, **attrs):
     return f'<geom name="{name}" type="box" pos="{p}" size="{s}" rgba="{rgba}" {extra}/>'
 
 
-def socket_xml(name, slots, depth, outer=0.04, rgba="0.2 0.35 0.8 1"):
+def socket_xml(name, slots, depth, outer=0.04, rgba="0.2 0.35 0.8 1", extra=""):
     """A static block of half size `outer` with rectangular through-slots down to the table.
 
     slots: [(centre_x, half_x, half_y)], sorted by x, centred on y = 0. The block is tiled by
-    full-width boxes between the slots and two boxes beside each slot.
+    full-width boxes between the slots and two boxes beside each slot. extra: more geoms of
+    the block's body (a marking).
     """
     geoms, x0, z = [], -outer, depth / 2
     for i, (cx, hx, hy) in enumerate(slots):
@@ -201,7 +209,7 @@ def socket_xml(name, slots, depth, outer=0.04, rgba="0.2 0.35 0.8 1"):
         x0 = cx + hx
     geoms.append(box_xml(f"{name}_end", ((x0 + outer) / 2, 0, z), ((outer - x0) / 2, outer, z),
                          rgba))
-    return f'<body name="{name}">{"".join(geoms)}</body>'
+    return f'<body name="{name}">{"".join(geoms)}{extra}</body>'
 
 
 # ----------------------------------------------------------------------------- tactile image
@@ -370,6 +378,7 @@ class TactileEnv:
         """Normal force per pad, the body it touches, and the gel shear since contact began."""
         m, d = self.model, self.data
         force = np.zeros(2)
+        load = np.zeros((2, 3))  # tangential force of the object on each pad, world frame
         touched = [None, None]
         best = np.zeros(2)
         f6 = np.zeros(6)
@@ -379,11 +388,15 @@ class TactileEnv:
                 if pad["geom"] in (c.geom1, c.geom2):
                     mujoco.mj_contactForce(m, d, i, f6)
                     force[k] += f6[0]
+                    sign = 1.0 if c.geom2 == pad["geom"] else -1.0  # f6 acts on geom2
+                    load[k] += sign * (f6[1] * c.frame[3:6] + f6[2] * c.frame[6:9])
                     other = c.geom2 if c.geom1 == pad["geom"] else c.geom1
                     if f6[0] > best[k]:
                         best[k], touched[k] = f6[0], m.geom_bodyid[other]
         self._prev_shear = self._shear.copy()
         hand_mat = d.body("hand").xmat.reshape(3, 3)
+        load_uv = (load @ hand_mat) * [1, 0, -1]  # hand frame: u = +x, v = -z
+        self.shear_force = load_uv[:, [0, 2]] * (force >= CONTACT_N)[:, None]
         for k, pad in enumerate(self._pads):
             if force[k] < CONTACT_N or touched[k] is None:
                 self._anchors[k] = None  # markers return to rest when contact ends
@@ -398,7 +411,9 @@ class TactileEnv:
             _, p_obj, p_pad = self._anchors[k]
             rel = self._to_world(b, p_obj) - self._to_world(pad["body"], p_pad)
             local = hand_mat.T @ rel  # hand frame: u = +x, v = -z
-            self._shear[k] = np.clip([local[0], -local[2]], -SHEAR_MAX_M, SHEAR_MAX_M)
+            # The gel stretches with the load it carries, and slides with the object.
+            stretch = [local[0], -local[2]] + GEL_SHEAR_M_PER_N * self.shear_force[k]
+            self._shear[k] = np.clip(stretch, -SHEAR_MAX_M, SHEAR_MAX_M)
         self.normal_force = force
         self.peak_force = max(getattr(self, "peak_force", 0.0), float(force.max()))
         self.slip = np.linalg.norm(self._shear - self._prev_shear, axis=1) * CONTROL_HZ
@@ -422,11 +437,20 @@ class TactileEnv:
                 "state": self.proprio()}
 
     def proprio(self):
+        """What a position-controlled arm reports: its commanded joint targets. The joints
+        themselves deflect under a held load by amounts no real encoder would resolve, and the
+        fingers stop wherever the object's width and softness let them; both would leak what
+        only touch should reveal."""
+        q = dict(zip(GRIPPER_JOINTS, self.target))
         d = self.data
-        q = {j: d.qpos[a] for j, a in self._qadr.items()}
-        opening = d.joint("finger_left").qpos[0] + d.joint("finger_right").qpos[0]
+        opening = d.actuator("finger_left").ctrl[0] + d.actuator("finger_right").ctrl[0]
         return np.array([q["x"], q["y"], q["z"], 0.0, q["pitch"], q["yaw"], opening, 0.0],
                         dtype=np.float32)
+
+    def hidden(self):
+        """The episode's hidden variables: what only touch should reveal and what the expert's
+        labels depend on, as {name: float} (categories as int)."""
+        return self.task.hidden(self.state)
 
     def render_rgb(self):
         h, w = self.rgb_size

@@ -2,11 +2,23 @@
 
 Imported by envs.py (import envs, not this file, first); tasks build their bodies with envs'
 scene helpers and act through a TactileEnv.
+
+Experts are scripts (Python generators, one action per control step) that move the arm's
+commanded targets, never its measured joints: joints deflect under loads, and an expert that
+corrected those deflections would write the hidden load into its actions. Each expert reads a
+hidden variable only from the step at which the touch observation determines it, and says so
+where it reads it. The tactile-blind expert (blind=True) runs the same script with the nominal
+value instead, so its actions never depend on the hidden answer.
 """
 import numpy as np
 
-from envs import (CONTACT_N, FINGER_KP, MAX_STEP_M, MAX_TURN_RAD, OBJ_ARMATURE, box_xml,
-                  opening_to_grip, socket_xml)
+from envs import (CONTACT_N, FINGER_KP, MAX_STEP_M, MAX_TURN_RAD, OBJ_ARMATURE, PAD_HALF_M,
+                  TAXELS, GEL_SOLIMP, box_xml, opening_to_grip, socket_xml)
+
+EXPERT_GAIN = 0.6  # fraction of the error corrected per step; 1.0 overshoots the actuator lag
+MOVE_GAIN = 1.0  # the same for moves of the commanded target alone (no lag in the loop)
+GRAVITY_MPS2 = 9.81
+OBJ_CONTACT = {"priority": "1", "solimp": GEL_SOLIMP}  # see PickTask.objects_xml
 
 
 def _quat_y(angle):
@@ -17,20 +29,49 @@ def _quat_z(angle):
     return np.array([np.cos(angle / 2), 0.0, 0.0, np.sin(angle / 2)])
 
 
-EXPERT_GAIN = 0.6  # fraction of the error corrected per step; 1.0 overshoots the actuator lag
+def _rot_z(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def _rot_y(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def _commanded(env):
+    """Commanded TCP position and hand rotation (slides, then yaw, then pitch)."""
+    x, y, z, pitch, yaw = env.target
+    return np.array([x, y, z]), _rot_z(yaw) @ _rot_y(pitch)
 
 
 def _clip_action(a):
     return np.clip(np.asarray(a, dtype=np.float32), -1.0, 1.0)
 
 
+def _wrap(angle):
+    return (angle + np.pi) % (2 * np.pi) - np.pi
+
+
+def _gate(err, tol, width):
+    """1 below tol, 0 above tol + width, linear between: smooth 'close enough'."""
+    return float(np.clip(1 - (err - tol) / width, 0, 1))
+
+
 class Task:
-    """A task: its bodies, randomisation, success test and privileged expert."""
+    """A task: its bodies, randomisation, hidden variables, success test and expert."""
     name = ""
     instruction = ""
     max_steps = 50
     action_dims = (0, 1, 2, 6)  # indices into [dx, dy, dz, droll, dpitch, dyaw, grip, pad]
     always_dim = False
+    needs_touch = True  # False: a control task that the camera alone can solve
+    hidden_keys = ()  # entries of the sampled episode that the expert's labels depend on
+
+    def hidden(self, state):
+        """{name: float, or int for a category} of the episode's hidden variables."""
+        return {k: state[k] if isinstance(state[k], (int, np.integer)) else float(state[k])
+                for k in self.hidden_keys}
 
     def objects_xml(self):
         raise NotImplementedError
@@ -45,27 +86,27 @@ class Task:
     def success(self, env):
         raise NotImplementedError
 
-    def expert(self, env, blind):
+    def script(self, env, blind):
+        """A generator of actions, one per control step."""
         raise NotImplementedError
 
-
-def _wrap(angle):
-    return (angle + np.pi) % (2 * np.pi) - np.pi
-
-
-def _gate(err, tol, width):
-    """1 below tol, 0 above tol + width, linear between: smooth 'close enough'."""
-    return float(np.clip(1 - (err - tol) / width, 0, 1))
+    def expert(self, env, blind):
+        steps = self.script(env, blind)
+        return lambda obs: next(steps)
 
 
+# ----------------------------------------------------------------------------- insertion
 class InsertTask(Task):
     """Insert a grasped plug into a socket. The plug starts grasped with a random in-hand offset
-    along the pads and tilt about the pad normal: a millimetre or two on the camera, but the
-    imprint's place and angle on the pads. The socket moves and turns a little (visible)."""
+    along the pads and tilt about the pad normal: the imprint's place and angle on the pads.
+    The finger guard hides the plug from the wrist camera, and in the front camera it is a
+    pixel or two behind the near finger. The socket moves and turns (visible); a polarised
+    socket is marked on its wide slot's side (visible)."""
     socket_depth_m = 0.025
     insert_depth_m = 0.012  # success: the tip this far below the socket's top
     socket_range_m = 0.03
     hover_m = 0.012  # the tip waits this far above the socket until it is aligned
+    hidden_keys = ("offset", "tilt")
 
     def __init__(self, name, instruction, plug, tip_z, slots, clearance_m, offset_max_m=0.008,
                  tilt_max_rad=0.1, yaw_max_rad=0.0, polarised=False, max_steps=40):
@@ -80,14 +121,16 @@ class InsertTask(Task):
 
     def objects_xml(self):
         boxes = "".join(box_xml(n, p, h, "0.9 0.5 0.1 1", mass="0.02") for n, p, h in self.plug)
-        return (socket_xml("socket", self.slots, self.socket_depth_m) +
+        mark = box_xml("socket_mark", (0.03, 0, self.socket_depth_m), (0.006, 0.03, 0.0008),
+                       "0.95 0.95 0.95 1") if self.polarised else ""
+        return (socket_xml("socket", self.slots, self.socket_depth_m, extra=mark) +
                 f'<body name="plug"><freejoint name="plug"/>{boxes}</body>')
 
     def sample(self, rng):
         r = self.socket_range_m
         return {"socket": rng.uniform(-r, r, 2),
                 "socket_yaw": rng.uniform(-self.yaw_max_rad, self.yaw_max_rad),
-                "flip": int(rng.integers(2)) if self.polarised else 0,  # hidden polarity
+                "flip": int(rng.integers(2)) if self.polarised else 0,  # marked: visible
                 "start": rng.uniform(-0.015, 0.015, 2),
                 "offset": rng.uniform(-self.offset_max_m, self.offset_max_m),
                 "tilt": rng.uniform(-self.tilt_max_rad, self.tilt_max_rad),
@@ -109,44 +152,53 @@ class InsertTask(Task):
         inside = np.linalg.norm(tip[:2] - socket[:2]) < 0.005
         return bool(inside and tip[2] < self.socket_depth_m - self.insert_depth_m)
 
-    def expert(self, env, blind):
+    def script(self, env, blind):
         s = env.state
-        yaw_goal = s["socket_yaw"] + (0.0 if blind else np.pi * s["flip"])
-
-        def act(obs):
-            hand, frame = env.hand_mat(), env.data.body("yaw_link").xmat.reshape(3, 3)
+        yaw_goal = s["socket_yaw"] + np.pi * s["flip"]
+        socket = env.data.body("socket").xpos[:2].copy()
+        while True:
+            tcp, hand = _commanded(env)
             if blind:  # nominal grasp: the plug centred on the pads and aligned with the hand
-                tip, axis = env.tcp() + hand @ [0, 0, self.tip_z], hand[:, 2]
-            else:
+                tip, axis = tcp + hand @ [0, 0, self.tip_z], hand[:, 2]
+            else:  # read from step 0: the imprint shows the plug's place and angle on the pads
                 tip, axis = self.tip(env), env.data.body("plug").xmat.reshape(3, 3)[:, 2]
-            local = frame.T @ axis
+            local = _rot_z(env.target[4]).T @ axis
             tilt = np.arctan2(local[0], local[2])  # plug axis from vertical, about hand y
-            yaw_err = _wrap(yaw_goal - env.data.joint("yaw").qpos[0])
-            err = env.data.body("socket").xpos[:2] - tip[:2]
+            yaw_err = _wrap(yaw_goal - env.target[4])
+            err = socket - tip[:2]
             # Smooth gate: hover above the socket until aligned, then go down (no mode switch).
             aligned = (_gate(np.linalg.norm(err), 0.0005, 0.002) * _gate(abs(tilt), 0.01, 0.03)
                        * _gate(abs(yaw_err), 0.01, 0.03))
             z_goal = self.socket_depth_m + self.hover_m - aligned * (self.hover_m + 0.02)
             move = EXPERT_GAIN * np.array([err[0], err[1], z_goal - tip[2]]) / MAX_STEP_M
-            return _clip_action([*move, 0, -EXPERT_GAIN * tilt / MAX_TURN_RAD,
-                                 EXPERT_GAIN * yaw_err / MAX_TURN_RAD, 1])
-        return act
+            yield _clip_action([*move, 0, -EXPERT_GAIN * tilt / MAX_TURN_RAD,
+                                EXPERT_GAIN * yaw_err / MAX_TURN_RAD, 1])
 
 
+# ----------------------------------------------------------------------------- pick and place
 class PickTask(Task):
-    """A box on the table grasped from above; lift, sort and search differ in what is hidden.
-    Its expert is a small state machine: approach, descend, close, lift (carry, lower,
-    release)."""
+    """A box on the table grasped from above; pick, lift, sort and search differ in what is
+    hidden. The script: approach, descend, close, lift, and (sort, search) carry, lower,
+    release."""
     obj_half = (0.012, 0.015, 0.03)  # narrower than a pad, so the imprint has edges
+    obj_rgba = "0.8 0.75 0.2 1"
     lift_z_m = 0.1  # TCP height of the lift
     place_z_m = 0.065  # TCP height when releasing over a bin
+    hover_m = 0.05  # approach height of the TCP above the grasp height
     grip_n = 2.0  # normal force per pad of the expert's grasp
+    tol_m = 0.003  # a commanded move is done this close to its goal
+    lift_accel_m = 0.002  # the lift's rise per step grows by this much each step
+    near_m = 0.005  # gap between each pad and the box before the squeeze
+    squeeze_steps = 4
 
     def objects_xml(self):
-        geom = box_xml("obj", (0, 0, 0), self.obj_half, "0.8 0.75 0.2 1", mass="0.1",
-                       priority="1")  # priority: the object's friction and softness rule
+        # priority: the object's friction rules its contacts, so it carries the gel's softness
+        geom = box_xml("obj", (0, 0, 0), self.obj_half, self.obj_rgba, mass="0.1", **OBJ_CONTACT)
         joint = f'<joint name="obj" type="free" armature="{OBJ_ARMATURE}"/>'
-        return f'<body name="obj">{joint}{geom}</body>'
+        return f'<body name="obj">{joint}{geom}{self.surface_xml()}</body>'
+
+    def surface_xml(self):
+        return ""
 
     def place(self, env, s):
         env.set_gripper([*s["start"], self.lift_z_m])
@@ -159,101 +211,182 @@ class PickTask(Task):
     def held(self, env):
         """Lifted and still between the pads (not slid down them)."""
         tcp, obj = env.tcp(), env.data.body("obj").xpos
-        return bool(tcp[2] > self.lift_z_m - 0.015 and abs(obj[2] - tcp[2]) < 0.01
+        return bool(tcp[2] > self.lift_z_m - 0.015 and abs(obj[2] - tcp[2]) < 0.02
                     and env.normal_force.min() > CONTACT_N)
 
-    def plan(self, env, blind):
-        """(grasp xy, grip force per pad, place xy or None) the expert acts on."""
-        raise NotImplementedError
+    def success(self, env):
+        return self.held(env)
 
-    def expert(self, env, blind):
-        xy, force, place_xy = self.plan(env, blind)
-        grip = self.grip_for(force)
-        grasp_z = self.obj_half[2]
-        mem = {"phase": "approach", "k": 0}
+    @staticmethod
+    def move(env, goal, grip, steps=1):
+        """Actions that bring the commanded TCP towards goal (xyz) with a grip command, until
+        it is within tol_m (and for at least `steps` steps)."""
+        while True:
+            err = np.asarray(goal) - env.target[:3]
+            yield _clip_action([*(MOVE_GAIN * err / MAX_STEP_M), 0, 0, 0, grip])
+            steps -= 1
+            if steps <= 0 and np.linalg.norm(err) < PickTask.tol_m:
+                return
 
-        def act(obs):
-            tcp, p = env.tcp(), mem["phase"]
-            goal, g = np.array([*xy, grasp_z + 0.05]), -1.0
-            if p == "approach" and np.linalg.norm(tcp[:2] - xy) < 0.003:
-                p = "descend"
-            if p == "descend":
-                goal[2] = grasp_z
-                if abs(tcp[2] - grasp_z) < 0.003:
-                    p = "close"
-            if p == "close":
-                goal[2], g, mem["k"] = grasp_z, grip, mem["k"] + 1
-                if mem["k"] > 4:
-                    p = "lift"
-            if p == "lift":
-                goal[2], g = self.lift_z_m, grip
-                if place_xy is not None and tcp[2] > self.lift_z_m - 0.01:
-                    p = "carry"
-            if p in ("carry", "lower", "release"):
-                goal, g = np.array([*place_xy, self.lift_z_m]), grip
-                if p == "carry" and np.linalg.norm(tcp[:2] - place_xy) < 0.004:
-                    p = "lower"
-                if p in ("lower", "release"):
-                    goal[2] = self.place_z_m
-                    if abs(tcp[2] - self.place_z_m) < 0.004:
-                        p = "release"
-                if p == "release":
-                    g = -1.0
-            mem["phase"] = p
-            move = EXPERT_GAIN * (goal - tcp) / MAX_STEP_M
-            return _clip_action([*move, 0, 0, 0, g])
-        return act
+    def grasp(self, env, xy, force_n, blind):
+        """Approach and descend with the pads open, close to a few mm from the box, then
+        squeeze gradually (closing at full speed would hit it); returns the grip command."""
+        z = self.obj_half[2]
+        yield from self.move(env, [*xy, z + self.hover_m], -1.0)
+        yield from self.move(env, [*xy, z], -1.0)
+        near = opening_to_grip(self.obj_half[1] + self.near_m)
+        yield from self.move(env, [*xy, z], near, steps=4)  # the fingers take 0.3 s
+        grip = self.grip_for(force_n)
+        for g in np.linspace(near, grip, self.squeeze_steps + 1)[1:]:
+            yield from self.move(env, [*xy, z], g)
+        yield from self.move(env, [*xy, z], grip)
+        return grip
+
+    def lift(self, env, xy, grip):
+        """Rise to lift_z_m, speeding up by LIFT_ACCEL_M per step: a jerk would shake a gentle
+        grip loose."""
+        k = 1
+        while env.target[2] < self.lift_z_m - self.tol_m:
+            rise = min(k * self.lift_accel_m, MAX_STEP_M, self.lift_z_m - env.target[2])
+            err = np.array([*xy, env.target[2] + rise]) - env.target[:3]
+            yield _clip_action([*(err / MAX_STEP_M), 0, 0, 0, grip])
+            k += 1
+
+    def script(self, env, blind):
+        xy = env.data.body("obj").xpos[:2].copy()  # visible to the camera
+        grip = yield from self.grasp(env, xy, self.grip_n, blind)
+        yield from self.lift(env, xy, grip)
+        yield from self.finish(env, grip, blind)
+
+    def finish(self, env, grip, blind):
+        """After the lift: hold still (pick, lift)."""
+        while True:
+            yield from self.move(env, env.target[:3].copy(), grip)
+
+    def carry(self, env, place_xy, grip):
+        """Carry the lifted object over place_xy, lower it and let go."""
+        yield from self.move(env, [*place_xy, self.lift_z_m], grip)
+        yield from self.move(env, [*place_xy, self.place_z_m], grip)
+        while True:
+            yield from self.move(env, [*place_xy, self.place_z_m], -1.0)
+
+
+class PickControlTask(PickTask):
+    """Control task: a box in plain view anywhere in an 8 cm square; the camera suffices, so
+    the tactile-blind expert is the expert."""
+    name = "pick"
+    instruction = "pick up the box"
+    max_steps = 40
+    needs_touch = False
+    region_m = 0.04
+
+    def sample(self, rng):
+        return {"obj": rng.uniform(-self.region_m, self.region_m, 2),
+                "start": rng.uniform(-0.02, 0.02, 2)}
+
+    def hidden(self, state):
+        return {"obj_x": float(state["obj"][0]), "obj_y": float(state["obj"][1])}
 
 
 class LiftTask(PickTask):
-    """Lift a fragile object of unknown mass and friction: too weak a grip lets it slip (the
-    markers show it), too strong crushes it (success needs every pad force <= CRUSH_N)."""
+    """Lift a fragile box of unknown mass gently: a grip weaker than its weight needs lets it
+    slip, one more than GENTLE times that force fails. The box looks the same at every mass;
+    the markers show the load it puts on the gel."""
     name = "lift"
-    instruction = "lift the object without crushing or dropping it"
-    max_steps = 40
-    crush_n = 3.5
-    mass_kg, friction = (0.05, 0.2), (0.35, 1.0)
-    nominal = (0.08, 0.8)  # the catalogue object a blind policy assumes
+    instruction = "lift the object gently, without letting it slip"
+    max_steps = 50
+    mass_kg = (0.03, 0.3)
+    mu = 0.6  # the box's friction on the pads (catalogue value, known)
+    gentle = 1.4  # success: peak pad force <= gentle * minimum holding force + GENTLE_SLACK_N
+    gentle_slack_n = 0.15
+    light_n = 0.3  # first grip: holds only the lightest boxes
+    tighten = 1.3  # grip growth per step while the box slips
+    margin = 1.3  # the final grip over the force the measured load needs
+    feel_m = 0.001  # the TCP rises this much per step while the grip is tuned
+    hidden_keys = ("mass",)
 
     def sample(self, rng):
         return {"obj": rng.uniform(-0.02, 0.02, 2), "start": rng.uniform(-0.02, 0.02, 2),
-                "mass": rng.uniform(*self.mass_kg), "mu": rng.uniform(*self.friction)}
+                "mass": rng.uniform(*self.mass_kg)}
 
     def place(self, env, s):
         b, (hx, hy, hz) = env.model.body("obj"), self.obj_half
         b.mass[0] = s["mass"]
         b.inertia[:] = s["mass"] / 3 * np.array([hy**2 + hz**2, hx**2 + hz**2, hx**2 + hy**2])
-        env.model.geom("obj").friction[0] = s["mu"]
+        env.model.geom("obj").friction[0] = self.mu
         super().place(env, s)
 
-    def need_n(self, mass, mu):
-        return 1.3 * mass * 9.81 / (2 * mu) + 0.2  # friction of two pads holds the weight
+    def need_n(self, mass):
+        """Normal force per pad at which the friction of two pads carries the weight."""
+        return mass * GRAVITY_MPS2 / (2 * self.mu)
 
-    def plan(self, env, blind):
-        s = env.state
-        force = self.need_n(*self.nominal) if blind else self.need_n(s["mass"], s["mu"])
-        return env.data.body("obj").xpos[:2].copy(), min(force, self.crush_n - 0.4), None
+    def grasp(self, env, xy, force_n, blind):
+        if blind:  # the grip that holds the heaviest catalogue box, whatever this one weighs
+            return (yield from super().grasp(env, xy, 1.15 * self.need_n(self.mass_kg[1]), blind))
+        force = self.light_n
+        yield from super().grasp(env, xy, force, blind)
+        calm = 0
+        while calm < 2:  # rise slowly until two steps in a row show no slip
+            # Read each step from the touch image: the load the markers show, the grip force
+            # the imprint shows. A slipping box drags the gel at the friction limit.
+            yield _clip_action([0, 0, self.feel_m / MAX_STEP_M, 0, 0, 0, self.grip_for(force)])
+            load = np.abs(env.shear_force[:, 1]).mean()
+            slipping = load > 0.95 * self.mu * env.normal_force.mean()
+            calm = 0 if slipping else calm + 1
+            force *= self.tighten if slipping else 1.0
+        return self.grip_for(max(force, self.margin * load / self.mu))
 
     def success(self, env):
-        return self.held(env) and env.peak_force <= self.crush_n
+        limit = self.gentle * self.need_n(env.state["mass"]) + self.gentle_slack_n
+        return self.held(env) and env.peak_force <= limit
 
 
 class SortTask(PickTask):
-    """Look-alike objects of three stiffnesses: grasp, feel how far the gel sinks in, and place
-    the object in the matching bin (soft: red, at -x; medium: green, at +y; hard: blue, at +x).
-    A blind policy assumes the nominal (medium) object."""
+    """Look-alike boxes with three surface textures on the faces the pads hold: smooth, fine
+    ribs or coarse ribs, 0.6 mm high, the same colour (too fine for the camera). Grasp, lift,
+    and put the box in its texture's bin (smooth: red at -x; fine: green at +y; coarse: blue
+    at +x). Every box has the same outer size, so the fingers close the same way."""
     name = "sort"
-    instruction = ("put the object in the red bin if it is soft, the green bin if it is medium, "
-                   "the blue bin if it is hard")
+    instruction = ("put the object in the red bin if it is smooth, the green bin if it has fine "
+                   "ribs, the blue bin if it has coarse ribs")
     max_steps = 60
     bin_m = 0.11
-    # (solref, solimp, bin centre, bin colour) per class; the object's contact params rule.
-    classes = {"soft": ("0.03 1", "0.1 0.9 0.01", (-bin_m, 0), "0.8 0.2 0.2 1"),
-               "medium": ("0.015 1", "0.5 0.95 0.004", (0, bin_m), "0.2 0.7 0.2 1"),
-               "hard": ("0.01 1", "0.95 0.99 0.001", (bin_m, 0), "0.2 0.3 0.8 1")}
+    rib_m = 0.0006  # height of the ribs above the face
+    recess_m = 0.004  # an unused rib sits this deep inside the box, out of reach of the pads
+    # (rib pitch, rib half-height) per texture in metres; None: a smooth skin
+    textures = {"smooth": None, "fine": (0.003, 0.0006), "coarse": (0.006, 0.0015)}
+    bins = {"smooth": ((-bin_m, 0), "0.8 0.2 0.2 1"), "fine": ((0, bin_m), "0.2 0.7 0.2 1"),
+            "coarse": ((bin_m, 0), "0.2 0.3 0.8 1")}
+    hidden_keys = ("kind",)
+
+    def _surface(self):
+        """[(texture, geom name, centre z, half-height)] of the geoms on each held face."""
+        hz = self.obj_half[2]
+        out = []
+        for kind, rib in self.textures.items():
+            if rib is None:
+                out.append((kind, f"skin_{kind}", 0.0, hz))
+                continue
+            pitch, half = rib
+            zs = np.arange(-hz + pitch / 2, hz, pitch)
+            out += [(kind, f"rib_{kind}{i}", z, half) for i, z in enumerate(zs)]
+        return out
+
+    def _face_y(self, active):
+        core = self.obj_half[1] - self.rib_m
+        return core + self.rib_m / 2 - (0 if active else self.recess_m)
+
+    def surface_xml(self):
+        geoms = []
+        for kind, name, z, half in self._surface():
+            for side, sign in (("l", 1), ("r", -1)):
+                geoms.append(box_xml(f"{name}_{side}", (0, sign * self._face_y(False), z),
+                                     (self.obj_half[0], self.rib_m / 2, half), self.obj_rgba,
+                                     mass="0", **OBJ_CONTACT))
+        return "".join(geoms)
 
     def objects_xml(self):
-        bins = "".join(self._bin_xml(n, c[2], c[3]) for n, c in self.classes.items())
+        bins = "".join(self._bin_xml(n, xy, rgba) for n, (xy, rgba) in self.bins.items())
         return super().objects_xml() + bins
 
     @staticmethod
@@ -266,46 +399,96 @@ class SortTask(PickTask):
 
     def sample(self, rng):
         return {"obj": rng.uniform(-0.01, 0.01, 2), "start": rng.uniform(-0.02, 0.02, 2),
-                "kind": list(self.classes)[int(rng.integers(len(self.classes)))]}
+                "kind": int(rng.integers(len(self.textures)))}
 
     def place(self, env, s):
-        solref, solimp = self.classes[s["kind"]][:2]
-        g = env.model.geom("obj")
-        g.solref[:] = [float(v) for v in solref.split()]
-        g.solimp[:3] = [float(v) for v in solimp.split()]
+        # The core box is narrower by rib_m; this texture's geoms stand out of it, the others
+        # sit inside it.
+        env.model.geom("obj").size[1] = self.obj_half[1] - self.rib_m
+        kind = list(self.textures)[s["kind"]]
+        for texture, name, _, _ in self._surface():
+            for side, sign in (("l", 1), ("r", -1)):
+                env.model.geom(f"{name}_{side}").pos[1] = sign * self._face_y(texture == kind)
         super().place(env, s)
 
-    def plan(self, env, blind):
-        kind = "medium" if blind else env.state["kind"]
-        place = np.array(self.classes[kind][2], dtype=float)
-        return env.data.body("obj").xpos[:2].copy(), self.grip_n, place
+    def finish(self, env, grip, blind):
+        # Read after the grasp: the ribs (or none) are in the imprint from the first contact.
+        kind = "smooth" if blind else list(self.textures)[env.state["kind"]]
+        yield from self.carry(env, np.array(self.bins[kind][0], dtype=float), grip)
 
     def success(self, env):
         obj = env.data.body("obj").xpos
-        goal = np.array(self.classes[env.state["kind"]][2])
+        goal = np.array(self.bins[list(self.textures)[env.state["kind"]]][0])
         return bool(np.all(np.abs(obj[:2] - goal) < 0.035) and obj[2] < 0.04
                     and env.normal_force.max() < CONTACT_N)
 
 
 class SearchTask(PickTask):
-    """Find and lift an object somewhere in a marked region, in dim light with a noisy camera:
-    its place is known only roughly (the region), the pads feel where it is."""
+    """Find a box in the dark and put it in a tight tray: the box, coloured like the table,
+    lies somewhere along a 5 cm line, in dim light with a noisy camera. A grasp at the line's
+    centre always touches it; the imprint's edge shows where it is along the pads. The tray
+    (fixed, known) fits the box with TRAY_CLEARANCE_M to spare, so an off-centre grasp puts the
+    box on the tray's wall."""
     name = "search"
-    instruction = "find the object in the dark region and lift it"
-    max_steps = 40
+    instruction = "find the object in the dark and put it in the tray"
+    max_steps = 60
     always_dim = True
-    region_m = 0.05
+    obj_rgba = "0.52 0.42 0.32 1"  # the table's colour
+    region_m = 0.025  # the box lies up to this far along x from the line's centre
+    tray_xy = (0.1, 0.0)
+    tray_clearance_m = 0.004
+    hidden_keys = ("offset",)
+
+    def objects_xml(self):
+        hx, hy = (h + self.tray_clearance_m for h in self.obj_half[:2])
+        wall, height = 0.003, 0.012
+        geoms = [box_xml("tray_floor", (0, 0, 0.002), (hx + wall, hy + wall, 0.002),
+                         "0.3 0.3 0.35 1")]
+        for i, (px, py, sx, sy) in enumerate(((hx + wall / 2, 0, wall / 2, hy + wall),
+                                              (-hx - wall / 2, 0, wall / 2, hy + wall),
+                                              (0, hy + wall / 2, hx, wall / 2),
+                                              (0, -hy - wall / 2, hx, wall / 2))):
+            geoms.append(box_xml(f"tray_{i}", (px, py, height), (sx, sy, height),
+                                 "0.3 0.3 0.35 1"))
+        x, y = self.tray_xy
+        return super().objects_xml() + f'<body name="tray" pos="{x} {y} 0">{"".join(geoms)}</body>'
 
     def sample(self, rng):
-        return {"obj": rng.uniform(-self.region_m, self.region_m, 2),
+        return {"offset": rng.uniform(-self.region_m, self.region_m),
+                "obj_y": rng.uniform(-0.005, 0.005),  # the closing pads centre it
                 "start": rng.uniform(-0.02, 0.02, 2)}
 
-    def plan(self, env, blind):
-        xy = np.zeros(2) if blind else env.data.body("obj").xpos[:2].copy()
-        return xy, self.grip_n, None
+    def place(self, env, s):
+        s["obj"] = np.array([s["offset"], s["obj_y"]])
+        super().place(env, s)
+
+    def imprint_offset(self, env):
+        """Where the box's centre is along the pads (hand x, m), from the imprint's edges."""
+        touched = (env.depth_maps() > 0).any(axis=(0, 1))  # (TAXELS,) columns along hand x
+        u = (np.arange(TAXELS) + 0.5) / TAXELS * 2 * PAD_HALF_M - PAD_HALF_M
+        lo, hi = u[touched].min(), u[touched].max()
+        if lo > u[0]:  # the box's -x edge is on the pad
+            return lo + self.obj_half[0] - PAD_HALF_M / TAXELS
+        if hi < u[-1]:
+            return hi - self.obj_half[0] + PAD_HALF_M / TAXELS
+        return 0.0
+
+    def script(self, env, blind):
+        xy = np.zeros(2)  # the line's centre
+        grip = yield from self.grasp(env, xy, self.grip_n, blind)
+        if not blind:  # read after the first grasp: the imprint's edge
+            xy[0] += self.imprint_offset(env)
+            z = self.obj_half[2]
+            yield from self.move(env, [0.0, 0.0, z], -1.0, steps=2)  # let go
+            yield from self.move(env, [*xy, z], -1.0)  # the pads pass beside the box
+            yield from self.move(env, [*xy, z], grip, steps=4)
+        yield from self.lift(env, xy, grip)
+        yield from self.carry(env, np.array(self.tray_xy), grip)
 
     def success(self, env):
-        return self.held(env)
+        obj, tray = env.data.body("obj").xpos, np.array(self.tray_xy)
+        return bool(np.all(np.abs(obj[:2] - tray) < self.tray_clearance_m + 0.002)
+                    and obj[2] < self.obj_half[2] + 0.006 and env.normal_force.max() < CONTACT_N)
 
 
 TASKS = {t.name: t for t in (
@@ -323,4 +506,4 @@ TASKS = {t.name: t for t in (
                tip_z=-0.031, slots=[(-0.006, 0.0015, 0.003), (0.006, 0.003, 0.003)],
                clearance_m=0.001, offset_max_m=0.006, yaw_max_rad=np.pi / 2, polarised=True,
                max_steps=70),
-    LiftTask(), SortTask(), SearchTask())}
+    LiftTask(), SortTask(), SearchTask(), PickControlTask())}
