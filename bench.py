@@ -225,8 +225,8 @@ def _kernels(x):
     return {"ridge": lin, "rbf": np.exp(-d2 / scale)}
 
 
-def kernel_ridge_r2(k, y, folds=CERT_FOLDS):
-    """Pooled out-of-fold R^2 of kernel ridge regression, y (N, V) -> (V,).
+def kernel_ridge_predict(k, y, folds=CERT_FOLDS):
+    """Out-of-fold predictions of kernel ridge regression, y (N, V) -> (N, V).
 
     Dual closed form, (K + alpha I)^-1 on centred targets; alpha is chosen in each training
     fold by its exact leave-one-out error (an inner cross-validation). A linear kernel of
@@ -236,27 +236,35 @@ def kernel_ridge_r2(k, y, folds=CERT_FOLDS):
     for f in range(folds):
         test = np.arange(n) % folds == f
         tr = ~test
-        ktr, ytr = k[np.ix_(tr, tr)], y[tr]
-        mean = ytr.mean(0)
+        ktr, ytr = k[np.ix_(tr, tr)], y[tr] - y[tr].mean(0)
         evals, evecs = np.linalg.eigh(ktr)
         best = None
         for alpha in RIDGE_ALPHAS * max(np.mean(np.diag(ktr)), 1e-12):
             # hat matrix H = K (K + alpha I)^-1 in the eigenbasis; LOO residual r / (1 - H_ii)
-            shrink = evals / (evals + alpha)
-            h = (evecs * shrink) @ evecs.T
-            loo = ((ytr - mean) - h @ (ytr - mean)) / (1 - np.diag(h))[:, None]
-            err = np.mean(loo ** 2)
-            if best is None or err < best[0]:
-                best = (err, alpha)
-        coef = np.linalg.solve(ktr + best[1] * np.eye(tr.sum()), ytr - mean)
-        pred[test] = k[np.ix_(test, tr)] @ coef + mean
+            h = (evecs * (evals / (evals + alpha))) @ evecs.T
+            loo = (ytr - h @ ytr) / (1 - np.diag(h))[:, None]
+            if best is None or np.mean(loo ** 2) < best[0]:
+                best = (np.mean(loo ** 2), alpha)
+        coef = np.linalg.solve(ktr + best[1] * np.eye(tr.sum()), ytr)
+        pred[test] = k[np.ix_(test, tr)] @ coef + y[tr].mean(0)
+    return pred
+
+
+def r2_score(y, pred):
+    """Pooled out-of-fold R^2 per column."""
     sst = ((y - y.mean(0)) ** 2).sum(0)
     return 1 - ((y - pred) ** 2).sum(0) / np.maximum(sst, 1e-12)
 
 
+def kernel_ridge_r2(k, y, folds=CERT_FOLDS):
+    return r2_score(y, kernel_ridge_predict(k, y, folds))
+
+
 def probe_table(feats, hidden, categorical):
-    """Best-time-step R^2 per (modality, probe, variable). A category becomes its one-hot
-    columns and reports their mean R^2. Returns {(modality, probe): (V,) R^2}."""
+    """Best-time-step scores per (modality, probe): {(modality, probe): (V,) R^2} and, for
+    categories, {(modality, probe, "acc"): (V,) accuracy} (NaN for continuous variables). A
+    category becomes its one-hot columns; its R^2 is their mean and its accuracy the argmax's.
+    """
     targets = []
     for v, cat in enumerate(categorical):
         col = hidden[:, v]
@@ -264,14 +272,19 @@ def probe_table(feats, hidden, categorical):
                        else col[:, None])
     out = {}
     for m in MODALITIES:
-        scores = np.full((len(PROBES), len(targets)), -np.inf)
+        r2 = np.full((len(PROBES), len(targets)), -np.inf)
+        acc = np.full((len(PROBES), len(targets)), np.nan)
         for x in feats[m]:  # one time step: (N, D)
             kernels = _kernels(x)
             for p, probe in enumerate(PROBES):
-                r2 = [kernel_ridge_r2(kernels[probe], y).mean() for y in targets]
-                scores[p] = np.maximum(scores[p], r2)
+                for v, y in enumerate(targets):
+                    pred = kernel_ridge_predict(kernels[probe], y)
+                    r2[p, v] = max(r2[p, v], r2_score(y, pred).mean())
+                    if categorical[v]:
+                        hit = np.mean(pred.argmax(1) == y.argmax(1))
+                        acc[p, v] = np.fmax(acc[p, v], hit)
         for p, probe in enumerate(PROBES):
-            out[m, probe] = scores[p]
+            out[m, probe], out[m, probe, "acc"] = r2[p], acc[p]
     return out
 
 
@@ -288,18 +301,22 @@ def certificate(tasks, episodes, seeds):
     print(f"R^2 of 5-fold cross-validated probes, best time step, {episodes} tactile-blind "
           f"episodes per task (seeds {CERT_SEED}..); ridge = linear on standardised raw "
           f"pixels/state, rbf = RBF kernel ridge; success on seeds 0..{seeds - 1}")
-    print(f"{'task':7s} {'touch?':6s} {'variable':9s} " + " ".join(
-        f"{m + ' ' + p:>12s}" for m in MODALITIES for p in PROBES) + f" {'expert':>7s} {'blind':>7s}")
+    cols = " ".join(f"{m + ' ' + p:>12s}" for m in MODALITIES for p in PROBES)
+    print(f"{'task':7s} {'touch?':6s} {'variable':9s} {cols} {'expert':>7s} {'blind':>7s}")
     for task in tasks:
         t0 = time.perf_counter()
         feats, hidden, names, categorical = blind_rollouts(task, episodes)
-        table = probe_table(feats, hidden, categorical) if names else {}
+        table = probe_table(feats, hidden, categorical)
         expert, blind = success_rate(task, seeds, False), success_rate(task, seeds, True)
         touch = "yes" if envs.TASKS[task].needs_touch else "no"
-        for v, name in enumerate(names or ["(none)"]):
-            cells = " ".join(f"{table[m, p][v]:12.2f}" if names else f"{'':12s}"
-                             for m in MODALITIES for p in PROBES)
+        for v, name in enumerate(names):
+            cells = " ".join(f"{table[m, p][v]:12.2f}" for m in MODALITIES for p in PROBES)
             print(f"{task:7s} {touch:6s} {name:9s} {cells} {expert:4d}/{seeds} {blind:4d}/{seeds}")
+            if categorical[v]:
+                cells = " ".join(f"{table[m, p, 'acc'][v]:12.2f}" for m in MODALITIES
+                                 for p in PROBES)
+                chance = np.max(np.unique(hidden[:, v], return_counts=True)[1]) / episodes
+                print(f"{'':7s} {'':6s} {'accuracy':9s} {cells}  (chance {chance:.2f})")
         print(f"        ({time.perf_counter() - t0:.0f} s)", flush=True)
 
 

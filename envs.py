@@ -10,8 +10,11 @@ Conventions (all tasks)
           env.action_mask (8,) bool marks the dims a task uses; slot 8 pads the model's D_a = 8.
   obs     rgb (H, W, 3) uint8, [front | wrist] views; tactile (Ht, Wt, 3) uint8, [left | right]
           pads; state (8,) float32 [x, y, z, roll, pitch, yaw, opening, 0] (m, rad, m) with
-          env.state_mask (8,) bool. Defaults rgb 32x64, tactile 32x64; 160x320 is the paper's.
-  info    normal_force (2,) N, slip (2,) m/s, shear (2, 2) m (u right, v down on each pad),
+          env.state_mask (8,) bool: the commanded targets (opening: both fingers' commanded
+          distances from the centre line, negative when squeezing past it), not the loaded
+          joints. Defaults rgb 32x64, tactile 32x64; 160x320 is the paper's.
+  info    normal_force (2,) N, slip (2,) m/s (the object's slide over each pad), shear (2, 2) m
+          (marker shift: slide plus the gel's stretch under load, u right, v down on each pad),
           depth (2, TAXELS, TAXELS) m, success bool.
   timing  every task: CONTROL_HZ = 10 control steps (= video and tactile frames) per second,
           SUBSTEPS physics steps of TIMESTEP_S each; env.max_steps bounds an episode.
@@ -20,16 +23,19 @@ Conventions (all tasks)
           env.step(action) -> (obs, reward, terminated, truncated, info), reward = success,
           terminated on success. The same seed replays the same episode bit for bit.
 
-Tasks (TASKS; what only touch reveals -> what the tactile-blind expert assumes instead)
+Tasks (TASKS in tasks.py; env.hidden() gives what only touch reveals, and the tactile-blind
+expert assumes instead)
   peg     grasped square peg, 1.5 mm clearance; in-hand offset and tilt -> centred, aligned.
   usb     flat plug, 0.8 mm clearance, socket turned up to 0.5 rad; in-hand offset and tilt.
-  power   polarised two-prong plug; the socket turned up to 90 deg, either way round (the
-          polarity is too fine for the camera, felt on contact) -> nominal polarity.
-  lift    fragile box of unknown mass and friction: slips if gripped too weakly, crushed above
-          3.5 N per pad -> the grip of the nominal (light, grippy) object.
-  sort    look-alike boxes of three stiffnesses, one bin each -> the medium one.
-  search  dim light and camera noise; the box lies anywhere in a 10 cm region -> its centre.
-The Task classes, the TASKS registry and the experts are in tasks.py.
+  power   two-prong plug, socket turned up to 90 deg either way round (marked, visible);
+          in-hand offset and tilt.
+  lift    fragile box of unknown mass: slips if gripped too weakly, fails above 1.4x the
+          grip its weight needs -> the grip for the heaviest box.
+  sort    boxes alike but for the texture of the held faces (smooth, fine or coarse ribs), one
+          bin each -> smooth.
+  search  a table-coloured box in the dark, anywhere along a 5 cm line, to be put in a tight
+          tray -> the line's centre.
+  pick    control task (needs_touch False): a box in plain view, picked up.
 """
 import functools
 import os
@@ -150,8 +156,10 @@ def _gripper_xml():
 
 
 def _actuator_xml():
-    slide = 'kp="2000" kv="90" forcerange="-40 40"'
-    hinge = 'kp="20" kv="0.9" forcerange="-3 3"'
+    # Stiff, as an industrial arm: a held load or a contact moves the joints by a tenth of a
+    # millimetre or less, below a camera pixel, so the cameras cannot read the load either.
+    slide = 'kp="20000" kv="280" forcerange="-40 40"'
+    hinge = 'kp="200" kv="3" forcerange="-3 3"'
     finger = f'kp="{FINGER_KP}" kv="10" forcerange="-20 20"'
     return f"""
 <actuator>
@@ -323,7 +331,7 @@ class TactileEnv:
         self._anchors = [None, None]
         self.peak_force = 0.0  # largest pad force at a control step this episode
         self._shear = np.zeros((2, 2))
-        self._prev_shear = np.zeros((2, 2))
+        self._slide = np.zeros((2, 2))  # the object's slide over each pad since contact began
         self._contact_info()
         obs = self._obs()
         return obs, self._info()
@@ -393,30 +401,32 @@ class TactileEnv:
                     other = c.geom2 if c.geom1 == pad["geom"] else c.geom1
                     if f6[0] > best[k]:
                         best[k], touched[k] = f6[0], m.geom_bodyid[other]
-        self._prev_shear = self._shear.copy()
+        prev_slide = self._slide.copy()
         hand_mat = d.body("hand").xmat.reshape(3, 3)
         load_uv = (load @ hand_mat) * [1, 0, -1]  # hand frame: u = +x, v = -z
         self.shear_force = load_uv[:, [0, 2]] * (force >= CONTACT_N)[:, None]
         for k, pad in enumerate(self._pads):
             if force[k] < CONTACT_N or touched[k] is None:
                 self._anchors[k] = None  # markers return to rest when contact ends
-                self._shear[k] = 0.0
+                self._shear[k] = self._slide[k] = 0.0
                 continue
             b, centre = touched[k], d.geom(pad["geom"]).xpos
             if self._anchors[k] is None or self._anchors[k][0] != b:
                 # Anchor one gel point to the object and one to the pad at contact onset.
                 self._anchors[k] = (b, self._to_local(b, centre),
                                     self._to_local(pad["body"], centre))
-                self._prev_shear[k] = 0.0
+                prev_slide[k] = 0.0
             _, p_obj, p_pad = self._anchors[k]
             rel = self._to_world(b, p_obj) - self._to_world(pad["body"], p_pad)
             local = hand_mat.T @ rel  # hand frame: u = +x, v = -z
             # The gel stretches with the load it carries, and slides with the object.
-            stretch = [local[0], -local[2]] + GEL_SHEAR_M_PER_N * self.shear_force[k]
+            self._slide[k] = [local[0], -local[2]]
+            stretch = self._slide[k] + GEL_SHEAR_M_PER_N * self.shear_force[k]
             self._shear[k] = np.clip(stretch, -SHEAR_MAX_M, SHEAR_MAX_M)
         self.normal_force = force
         self.peak_force = max(getattr(self, "peak_force", 0.0), float(force.max()))
-        self.slip = np.linalg.norm(self._shear - self._prev_shear, axis=1) * CONTROL_HZ
+        # Slip: how fast the object slides over the gel (past the markers' range too).
+        self.slip = np.linalg.norm(self._slide - prev_slide, axis=1) * CONTROL_HZ
 
     def _to_local(self, body, p):
         d = self.data

@@ -12,8 +12,8 @@ value instead, so its actions never depend on the hidden answer.
 """
 import numpy as np
 
-from envs import (CONTACT_N, FINGER_KP, MAX_STEP_M, MAX_TURN_RAD, OBJ_ARMATURE, PAD_HALF_M,
-                  TAXELS, GEL_SOLIMP, box_xml, opening_to_grip, socket_xml)
+from envs import (CONTACT_N, CONTROL_HZ, FINGER_KP, GEL_SOLIMP, MAX_STEP_M, MAX_TURN_RAD,
+                  OBJ_ARMATURE, PAD_HALF_M, TAXELS, box_xml, opening_to_grip, socket_xml)
 
 EXPERT_GAIN = 0.6  # fraction of the error corrected per step; 1.0 overshoots the actuator lag
 MOVE_GAIN = 1.0  # the same for moves of the commanded target alone (no lag in the loop)
@@ -103,7 +103,7 @@ class InsertTask(Task):
     pixel or two behind the near finger. The socket moves and turns (visible); a polarised
     socket is marked on its wide slot's side (visible)."""
     socket_depth_m = 0.025
-    insert_depth_m = 0.012  # success: the tip this far below the socket's top
+    insert_depth_m = 0.01  # success: the tip this far below the top (the pads stop it at 14 mm)
     socket_range_m = 0.03
     hover_m = 0.012  # the tip waits this far above the socket until it is aligned
     hidden_keys = ("offset", "tilt")
@@ -187,7 +187,7 @@ class PickTask(Task):
     hover_m = 0.05  # approach height of the TCP above the grasp height
     grip_n = 2.0  # normal force per pad of the expert's grasp
     tol_m = 0.003  # a commanded move is done this close to its goal
-    lift_accel_m = 0.002  # the lift's rise per step grows by this much each step
+    lift_accel_m = 0.001  # the lift's rise per step grows by this much each step
     near_m = 0.005  # gap between each pad and the box before the squeeze
     squeeze_steps = 4
 
@@ -209,9 +209,9 @@ class PickTask(Task):
         return opening_to_grip(self.obj_half[1] - force_n / FINGER_KP)
 
     def held(self, env):
-        """Lifted and still between the pads (not slid down them)."""
+        """Lifted: the hand up, the box clear of the table and still between both pads."""
         tcp, obj = env.tcp(), env.data.body("obj").xpos
-        return bool(tcp[2] > self.lift_z_m - 0.015 and abs(obj[2] - tcp[2]) < 0.02
+        return bool(tcp[2] > self.lift_z_m - 0.015 and obj[2] - self.obj_half[2] > 0.02
                     and env.normal_force.min() > CONTACT_N)
 
     def success(self, env):
@@ -301,8 +301,9 @@ class LiftTask(PickTask):
     gentle_slack_n = 0.15
     light_n = 0.3  # first grip: holds only the lightest boxes
     tighten = 1.3  # grip growth per step while the box slips
-    margin = 1.3  # the final grip over the force the measured load needs
-    feel_m = 0.001  # the TCP rises this much per step while the grip is tuned
+    trim = 1.1  # grip growth per step while the grip holds with less than MARGIN to spare
+    margin = 1.2  # the grip over the force that the measured load needs
+    feel_m = 0.0005  # the TCP rises this much per step while the grip is tuned
     hidden_keys = ("mass",)
 
     def sample(self, rng):
@@ -322,19 +323,20 @@ class LiftTask(PickTask):
 
     def grasp(self, env, xy, force_n, blind):
         if blind:  # the grip that holds the heaviest catalogue box, whatever this one weighs
-            return (yield from super().grasp(env, xy, 1.15 * self.need_n(self.mass_kg[1]), blind))
+            return (yield from super().grasp(env, xy, 1.3 * self.need_n(self.mass_kg[1]), blind))
         force = self.light_n
         yield from super().grasp(env, xy, force, blind)
         calm = 0
-        while calm < 2:  # rise slowly until two steps in a row show no slip
-            # Read each step from the touch image: the load the markers show, the grip force
-            # the imprint shows. A slipping box drags the gel at the friction limit.
+        while calm < 2:  # rise slowly until two steps in a row show a secure grip
             yield _clip_action([0, 0, self.feel_m / MAX_STEP_M, 0, 0, 0, self.grip_for(force)])
+            # Read each step from the markers whether the box slides over the gel (left behind
+            # by the rise), and the load it puts on the gel; the imprint gives the grip force.
+            slipping = env.slip.max() > 0.5 * self.feel_m * CONTROL_HZ
             load = np.abs(env.shear_force[:, 1]).mean()
-            slipping = load > 0.95 * self.mu * env.normal_force.mean()
-            calm = 0 if slipping else calm + 1
-            force *= self.tighten if slipping else 1.0
-        return self.grip_for(max(force, self.margin * load / self.mu))
+            short = env.normal_force.mean() < self.margin * load / self.mu
+            calm = 0 if slipping or short else calm + 1
+            force *= self.tighten if slipping else self.trim if short else 1.0
+        return self.grip_for(force)
 
     def success(self, env):
         limit = self.gentle * self.need_n(env.state["mass"]) + self.gentle_slack_n
@@ -431,7 +433,7 @@ class SearchTask(PickTask):
     box on the tray's wall."""
     name = "search"
     instruction = "find the object in the dark and put it in the tray"
-    max_steps = 60
+    max_steps = 70
     always_dim = True
     obj_rgba = "0.52 0.42 0.32 1"  # the table's colour
     region_m = 0.025  # the box lies up to this far along x from the line's centre

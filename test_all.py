@@ -638,6 +638,61 @@ def test_peg_expert_succeeds():
         assert info["success"]
 
 
+def test_suite_declares_hidden_variables():
+    needs = [name for name, task in envs.TASKS.items() if task.needs_touch]
+    assert len(needs) >= 5 and len(envs.TASKS) > len(needs)  # and a control task
+    for name in envs.TASKS:
+        env = envs.make(name)
+        env.reset(seed=0)
+        hidden = env.hidden()
+        assert hidden and all(type(v) in (int, float) for v in hidden.values()), name
+
+
+def _run_with_load(force_n, seed=0, steps=30):
+    """Expert lift with a downward force_n pulling on the box; returns states and box heights."""
+    env = envs.make("lift")
+    obs, _ = env.reset(seed=seed)
+    env.data.xfrc_applied[env.model.body("obj").id, 2] = -force_n  # stays until the next reset
+    policy = envs.expert_policy(env, blind=True)  # actions that ignore the load
+    states, heights = [obs["state"]], []
+    for _ in range(steps):
+        obs, *_ = env.step(policy(obs))
+        states.append(obs["state"])
+        heights.append(env.data.body("obj").xpos[2] - env.data.joint("z").qpos[0])
+    return np.stack(states), np.array(heights)
+
+
+def test_state_ignores_the_load_on_the_grasped_object():
+    """A position-controlled arm reports its commanded targets: a load on the held box moves
+    the joints and the box, never the state."""
+    (s0, h0), (s1, h1) = _run_with_load(0.0), _run_with_load(1.5)
+    assert np.abs(h1 - h0).max() > 1e-4  # the load did act on the box and the hand
+    np.testing.assert_array_equal(s0, s1)
+
+
+def test_small_certificate():
+    """40 tactile-blind peg episodes: the in-hand offset shows in touch, not in camera or state
+    (the README's table has 200 episodes; the margins here are for 40)."""
+    import bench
+
+    feats, hidden, names, categorical = bench.blind_rollouts("peg", 40)
+    table = bench.probe_table(feats, hidden, categorical)
+    r2 = {m: max(table[m, p][names.index("offset")] for p in bench.PROBES)
+          for m in bench.MODALITIES}
+    assert r2["touch"] > 0.7 and r2["camera"] < 0.45 and r2["state"] < 0.45, r2
+
+
+def test_ridge_probe_recovers_a_linear_target_and_not_noise():
+    import bench
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(100, 20))
+    k = bench._kernels(x)["ridge"]
+    signal = x[:, :3] @ [1.0, -2.0, 0.5] + 0.1 * rng.normal(size=100)
+    assert bench.kernel_ridge_r2(k, signal[:, None])[0] > 0.9
+    assert bench.kernel_ridge_r2(k, rng.normal(size=(100, 1)))[0] < 0.1
+
+
 def test_collect_writes_documented_keys(tmp_path):
     paths = envs.collect("peg", 2, 0, str(tmp_path))
     again = envs.collect("peg", 1, 0, str(tmp_path / "again"))
