@@ -188,22 +188,19 @@ def _modality(obs, env):
 def blind_rollouts(task, episodes, seed=CERT_SEED):
     """Tactile-blind expert episodes, whose actions do not depend on the hidden answer.
 
-    Returns ({modality: (T, N, D) float32}, hidden (N, V), hidden names, categorical flags); an
-    episode that ends before step T - 1 repeats its last observation."""
+    Returns ({modality: (T, N, D) float32}, hidden (N, V), hidden names, categorical flags).
+    Every episode runs all max_steps, past success: an episode cut short at its success would
+    show the outcome (which depends on the hidden answer) by when it stops."""
     env = envs.make(task)
-    steps = env.max_steps + 1
     feats, hidden = {m: [] for m in MODALITIES}, []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
         hidden.append(env.hidden())
         policy = envs.expert_policy(env, blind=True)
         seq = [_modality(obs, env)]
-        done = False
-        while not done:
-            obs, _, terminated, truncated, _ = env.step(policy(obs))
-            done = terminated or truncated
+        for _ in range(env.max_steps):
+            obs, *_ = env.step(policy(obs))
             seq.append(_modality(obs, env))
-        seq += [seq[-1]] * (steps - len(seq))
         for m in MODALITIES:
             feats[m].append(np.stack([f[m] for f in seq]))
     env.close()

@@ -53,6 +53,7 @@ MAX_STEP_M = 0.01  # xyz displacement of the target per control step at |a| = 1
 MAX_TURN_RAD = 0.1  # pitch / yaw rotation of the target per control step at |a| = 1
 LEASH_M, LEASH_RAD = 0.02, 0.2  # targets stay this close to the joints, so forces stay bounded
 TIMESTEP_S = 0.004
+NOSLIP_ITERATIONS = 30  # suppress the creep of soft friction, which moves a held box by its load
 CONTROL_HZ = 10
 SUBSTEPS = round(1.0 / (CONTROL_HZ * TIMESTEP_S))
 SETTLE_STEPS = 50  # physics steps after a reset so a grasped object comes to rest
@@ -84,7 +85,8 @@ def _header_xml(dim):
     light = 0.12 if dim else 0.6  # dim=True darkens the scene (camera noise is added too)
     return f"""
 <compiler angle="radian" autolimits="true"/>
-<option timestep="{TIMESTEP_S}" integrator="implicitfast" cone="elliptic" impratio="10"/>
+<option timestep="{TIMESTEP_S}" integrator="implicitfast" cone="elliptic" impratio="10"
+        noslip_iterations="{NOSLIP_ITERATIONS}"/>
 <visual>
   <quality shadowsize="0" offsamples="0"/>
   <headlight ambient="{light / 3:.3f} {light / 3:.3f} {light / 3:.3f}"

@@ -186,23 +186,29 @@ class PickTask(Task):
     place_z_m = 0.065  # TCP height when releasing over a bin
     hover_m = 0.05  # approach height of the TCP above the grasp height
     grip_n = 2.0  # normal force per pad of the expert's grasp
+    mu = 0.6  # the box's friction on the pads (a catalogue value, known)
     tol_m = 0.003  # a commanded move is done this close to its goal
     lift_accel_m = 0.001  # the lift's rise per step grows by this much each step
+    lift_speed_m = 0.005  # up to this rise per step: soft friction creeps more at speed
     near_m = 0.005  # gap between each pad and the box before the squeeze
     squeeze_steps = 4
 
     def objects_xml(self):
         # priority: the object's friction rules its contacts, so it carries the gel's softness
-        geom = box_xml("obj", (0, 0, 0), self.obj_half, self.obj_rgba, mass="0.1", **OBJ_CONTACT)
+        geom = box_xml("obj", (0, 0, 0), self.obj_half, self.obj_rgba, mass="0.1",
+                       friction=f"{self.mu} 0.01 0.001", **OBJ_CONTACT)
         joint = f'<joint name="obj" type="free" armature="{OBJ_ARMATURE}"/>'
-        return f'<body name="obj">{joint}{geom}{self.surface_xml()}</body>'
-
-    def surface_xml(self):
-        return ""
+        return f'<body name="obj">{joint}{geom}</body>'
 
     def place(self, env, s):
         env.set_gripper([*s["start"], self.lift_z_m])
         env.set_free("obj", [*s["obj"], self.obj_half[2]])
+
+    def set_mass(self, env, mass):
+        """Give the box a mass (a solid box's inertia); it looks the same at every mass."""
+        b, (hx, hy, hz) = env.model.body("obj"), self.obj_half
+        b.mass[0] = mass
+        b.inertia[:] = mass / 3 * np.array([hy**2 + hz**2, hx**2 + hz**2, hx**2 + hy**2])
 
     def grip_for(self, force_n):
         """Grip command whose position target squeezes the object with force_n per pad."""
@@ -247,7 +253,7 @@ class PickTask(Task):
         grip loose."""
         k = 1
         while env.target[2] < self.lift_z_m - self.tol_m:
-            rise = min(k * self.lift_accel_m, MAX_STEP_M, self.lift_z_m - env.target[2])
+            rise = min(k * self.lift_accel_m, self.lift_speed_m, self.lift_z_m - env.target[2])
             err = np.array([*xy, env.target[2] + rise]) - env.target[:3]
             yield _clip_action([*(err / MAX_STEP_M), 0, 0, 0, grip])
             k += 1
@@ -296,13 +302,13 @@ class LiftTask(PickTask):
     instruction = "lift the object gently, without letting it slip"
     max_steps = 50
     mass_kg = (0.03, 0.3)
-    mu = 0.6  # the box's friction on the pads (catalogue value, known)
-    gentle = 1.4  # success: peak pad force <= gentle * minimum holding force + GENTLE_SLACK_N
+    gentle = 1.6  # success: peak pad force <= gentle * minimum holding force + GENTLE_SLACK_N
     gentle_slack_n = 0.15
     light_n = 0.3  # first grip: holds only the lightest boxes
     tighten = 1.3  # grip growth per step while the box slips
     trim = 1.1  # grip growth per step while the grip holds with less than MARGIN to spare
-    margin = 1.2  # the grip over the force that the measured load needs
+    margin = 1.3  # the grip over the force that the measured load needs (soft friction creeps
+    # near its limit)
     feel_m = 0.0005  # the TCP rises this much per step while the grip is tuned
     hidden_keys = ("mass",)
 
@@ -311,10 +317,7 @@ class LiftTask(PickTask):
                 "mass": rng.uniform(*self.mass_kg)}
 
     def place(self, env, s):
-        b, (hx, hy, hz) = env.model.body("obj"), self.obj_half
-        b.mass[0] = s["mass"]
-        b.inertia[:] = s["mass"] / 3 * np.array([hy**2 + hz**2, hx**2 + hz**2, hx**2 + hy**2])
-        env.model.geom("obj").friction[0] = self.mu
+        self.set_mass(env, s["mass"])
         super().place(env, s)
 
     def need_n(self, mass):
@@ -323,7 +326,7 @@ class LiftTask(PickTask):
 
     def grasp(self, env, xy, force_n, blind):
         if blind:  # the grip that holds the heaviest catalogue box, whatever this one weighs
-            return (yield from super().grasp(env, xy, 1.3 * self.need_n(self.mass_kg[1]), blind))
+            return (yield from super().grasp(env, xy, 1.6 * self.need_n(self.mass_kg[1]), blind))
         force = self.light_n
         yield from super().grasp(env, xy, force, blind)
         calm = 0
@@ -344,51 +347,22 @@ class LiftTask(PickTask):
 
 
 class SortTask(PickTask):
-    """Look-alike boxes with three surface textures on the faces the pads hold: smooth, fine
-    ribs or coarse ribs, 0.6 mm high, the same colour (too fine for the camera). Grasp, lift,
-    and put the box in its texture's bin (smooth: red at -x; fine: green at +y; coarse: blue
-    at +x). Every box has the same outer size, so the fingers close the same way."""
+    """Look-alike boxes of three weights, one bin each (light: red at -x; medium: green at +y;
+    heavy: blue at +x). Grasp firmly, lift, feel the weight in the markers' shear, place."""
     name = "sort"
-    instruction = ("put the object in the red bin if it is smooth, the green bin if it has fine "
-                   "ribs, the blue bin if it has coarse ribs")
+    instruction = ("put the object in the red bin if it is light, the green bin if it is medium, "
+                   "the blue bin if it is heavy")
     max_steps = 60
+    grip_n = 4.0  # firm enough for the heaviest box
     bin_m = 0.11
-    rib_m = 0.0006  # height of the ribs above the face
-    recess_m = 0.004  # an unused rib sits this deep inside the box, out of reach of the pads
-    # (rib pitch, rib half-height) per texture in metres; None: a smooth skin
-    textures = {"smooth": None, "fine": (0.003, 0.0006), "coarse": (0.006, 0.0015)}
-    bins = {"smooth": ((-bin_m, 0), "0.8 0.2 0.2 1"), "fine": ((0, bin_m), "0.2 0.7 0.2 1"),
-            "coarse": ((bin_m, 0), "0.2 0.3 0.8 1")}
+    jitter_kg = 0.01  # each class's mass varies by up to this much
+    classes = {"light": (0.04, (-bin_m, 0), "0.8 0.2 0.2 1"),
+               "medium": (0.14, (0, bin_m), "0.2 0.7 0.2 1"),
+               "heavy": (0.24, (bin_m, 0), "0.2 0.3 0.8 1")}  # (mass kg, bin centre, colour)
     hidden_keys = ("kind",)
 
-    def _surface(self):
-        """[(texture, geom name, centre z, half-height)] of the geoms on each held face."""
-        hz = self.obj_half[2]
-        out = []
-        for kind, rib in self.textures.items():
-            if rib is None:
-                out.append((kind, f"skin_{kind}", 0.0, hz))
-                continue
-            pitch, half = rib
-            zs = np.arange(-hz + pitch / 2, hz, pitch)
-            out += [(kind, f"rib_{kind}{i}", z, half) for i, z in enumerate(zs)]
-        return out
-
-    def _face_y(self, active):
-        core = self.obj_half[1] - self.rib_m
-        return core + self.rib_m / 2 - (0 if active else self.recess_m)
-
-    def surface_xml(self):
-        geoms = []
-        for kind, name, z, half in self._surface():
-            for side, sign in (("l", 1), ("r", -1)):
-                geoms.append(box_xml(f"{name}_{side}", (0, sign * self._face_y(False), z),
-                                     (self.obj_half[0], self.rib_m / 2, half), self.obj_rgba,
-                                     mass="0", **OBJ_CONTACT))
-        return "".join(geoms)
-
     def objects_xml(self):
-        bins = "".join(self._bin_xml(n, xy, rgba) for n, (xy, rgba) in self.bins.items())
+        bins = "".join(self._bin_xml(n, xy, rgba) for n, (_, xy, rgba) in self.classes.items())
         return super().objects_xml() + bins
 
     @staticmethod
@@ -400,27 +374,27 @@ class SortTask(PickTask):
         return f'<body name="bin_{name}" pos="{xy[0]} {xy[1]} 0">{"".join(geoms)}</body>'
 
     def sample(self, rng):
+        kind = int(rng.integers(len(self.classes)))
+        mass = list(self.classes.values())[kind][0] + rng.uniform(-1, 1) * self.jitter_kg
         return {"obj": rng.uniform(-0.01, 0.01, 2), "start": rng.uniform(-0.02, 0.02, 2),
-                "kind": int(rng.integers(len(self.textures)))}
+                "kind": kind, "mass": mass}
 
     def place(self, env, s):
-        # The core box is narrower by rib_m; this texture's geoms stand out of it, the others
-        # sit inside it.
-        env.model.geom("obj").size[1] = self.obj_half[1] - self.rib_m
-        kind = list(self.textures)[s["kind"]]
-        for texture, name, _, _ in self._surface():
-            for side, sign in (("l", 1), ("r", -1)):
-                env.model.geom(f"{name}_{side}").pos[1] = sign * self._face_y(texture == kind)
+        self.set_mass(env, s["mass"])
         super().place(env, s)
 
+    def weigh(self, env):
+        """The class whose weight is nearest the load the markers show (after the lift)."""
+        mass = 2 * np.abs(env.shear_force[:, 1]).mean() / GRAVITY_MPS2
+        return min(self.classes, key=lambda k: abs(self.classes[k][0] - mass))
+
     def finish(self, env, grip, blind):
-        # Read after the grasp: the ribs (or none) are in the imprint from the first contact.
-        kind = "smooth" if blind else list(self.textures)[env.state["kind"]]
-        yield from self.carry(env, np.array(self.bins[kind][0], dtype=float), grip)
+        kind = "medium" if blind else self.weigh(env)  # read once lifted: the load on the gel
+        yield from self.carry(env, np.array(self.classes[kind][1], dtype=float), grip)
 
     def success(self, env):
         obj = env.data.body("obj").xpos
-        goal = np.array(self.bins[list(self.textures)[env.state["kind"]]][0])
+        goal = np.array(list(self.classes.values())[env.state["kind"]][1])
         return bool(np.all(np.abs(obj[:2] - goal) < 0.035) and obj[2] < 0.04
                     and env.normal_force.max() < CONTACT_N)
 
