@@ -270,11 +270,13 @@ class PickTask(Task):
             yield from self.move(env, env.target[:3].copy(), grip)
 
     def carry(self, env, place_xy, grip):
-        """Carry the lifted object over place_xy, lower it and let go."""
+        """Carry the lifted object over place_xy, lower it and let go (opening the pads only
+        a little, so that they stay clear of a bin's walls)."""
         yield from self.move(env, [*place_xy, self.lift_z_m], grip)
         yield from self.move(env, [*place_xy, self.place_z_m], grip)
         while True:
-            yield from self.move(env, [*place_xy, self.place_z_m], -1.0)
+            yield from self.move(env, [*place_xy, self.place_z_m],
+                                 opening_to_grip(self.obj_half[1] + self.near_m))
 
 
 class PickControlTask(PickTask):
@@ -354,6 +356,7 @@ class SortTask(PickTask):
                    "the blue bin if it is heavy")
     max_steps = 60
     grip_n = 4.0  # firm enough for the heaviest box
+    place_z_m = 0.037  # set down on the bin's floor: a dropped box bounces by its weight
     bin_m = 0.11
     jitter_kg = 0.01  # each class's mass varies by up to this much
     classes = {"light": (0.04, (-bin_m, 0), "0.8 0.2 0.2 1"),
@@ -410,6 +413,7 @@ class SearchTask(PickTask):
     max_steps = 70
     always_dim = True
     obj_rgba = "0.52 0.42 0.32 1"  # the table's colour
+    mu = 0.8  # grippier than the default box: a 0.6 box pushed off-centre tips over
     region_m = 0.025  # the box lies up to this far along x from the line's centre
     tray_xy = (0.1, 0.0)
     tray_clearance_m = 0.004
@@ -435,6 +439,9 @@ class SearchTask(PickTask):
                 "start": rng.uniform(-0.02, 0.02, 2)}
 
     def place(self, env, s):
+        # Darker than dim: a quarter of its light, so the box is lost in the camera's noise.
+        env.model.vis.headlight.ambient[:] = env.model.vis.headlight.diffuse[:] = 0.03
+        env.model.light_diffuse[:] = 0.025
         s["obj"] = np.array([s["offset"], s["obj_y"]])
         super().place(env, s)
 
