@@ -185,13 +185,13 @@ def _modality(obs, env):
             "touch": obs["tactile"].reshape(-1)}
 
 
-def blind_rollouts(task, episodes, seed=CERT_SEED):
+def blind_rollouts(task, episodes, seed=CERT_SEED, max_steps=None):
     """Tactile-blind expert episodes, whose actions do not depend on the hidden answer.
 
     Returns ({modality: (T, N, D) float32}, hidden (N, V), hidden names, categorical flags).
     Every episode runs all max_steps, past success: an episode cut short at its success would
     show the outcome (which depends on the hidden answer) by when it stops."""
-    env = envs.make(task)
+    env = envs.make(task, max_steps=max_steps)
     feats, hidden = {m: [] for m in MODALITIES}, []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)

@@ -671,11 +671,12 @@ def test_state_ignores_the_load_on_the_grasped_object():
 
 
 def test_small_certificate():
-    """40 tactile-blind peg episodes: the in-hand offset shows in touch, not in camera or state
-    (the README's table has 200 episodes; the margins here are for 40)."""
+    """40 tactile-blind peg episodes of 15 steps (the plug reaches the socket by step 10): the
+    in-hand offset shows in touch, not in camera or state (the README's table has 200 full
+    episodes; the margins here are for 40)."""
     import bench
 
-    feats, hidden, names, categorical = bench.blind_rollouts("peg", 40)
+    feats, hidden, names, categorical = bench.blind_rollouts("peg", 40, max_steps=15)
     table = bench.probe_table(feats, hidden, categorical)
     r2 = {m: max(table[m, p][names.index("offset")] for p in bench.PROBES)
           for m in bench.MODALITIES}
