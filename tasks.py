@@ -189,7 +189,7 @@ class PickTask(Task):
     mu = 0.6  # the box's friction on the pads (a catalogue value, known)
     tol_m = 0.003  # a commanded move is done this close to its goal
     lift_accel_m = 0.001  # the lift's rise per step grows by this much each step
-    lift_speed_m = 0.005  # up to this rise per step: soft friction creeps more at speed
+    lift_speed_m = 0.005  # and is at most this much
     near_m = 0.005  # gap between each pad and the box before the squeeze
     squeeze_steps = 4
 
