@@ -29,10 +29,9 @@ expert assumes instead)
   usb     flat plug, 0.8 mm clearance, socket turned up to 0.5 rad; in-hand offset and tilt.
   power   two-prong plug, socket turned up to 90 deg either way round (marked, visible);
           in-hand offset and tilt.
-  lift    fragile box of unknown mass: slips if gripped too weakly, fails above 1.4x the
+  lift    fragile box of unknown mass: slips if gripped too weakly, fails above 1.6x the
           grip its weight needs -> the grip for the heaviest box.
-  sort    boxes alike but for the texture of the held faces (smooth, fine or coarse ribs), one
-          bin each -> smooth.
+  sort    look-alike boxes of three weights, one bin each -> the medium one.
   search  a table-coloured box in the dark, anywhere along a 5 cm line, to be put in a tight
           tray -> the line's centre.
   pick    control task (needs_touch False): a box in plain view, picked up.
