@@ -7,6 +7,8 @@
     python bench.py random [--episodes 1000]   # random actions: NaN, warnings, forces
     python bench.py collect --task peg [--episodes 100]   # demo collection time
     python bench.py video --task peg [--out media]        # MP4, PNG strip, contact PNG
+    python bench.py certificate [--tasks peg,lift] [--episodes 200] [--seeds 50]
+                                               # what camera, state and touch reveal, per task
 
 Figures for the whole default run (wall time, peak memory) come from timing the run itself:
     /usr/bin/time -v python train.py --tiny     # 'Maximum resident set size'
@@ -186,6 +188,153 @@ def collect_time(task, episodes, out):
           f"({before} were already in {out}); {ok} of {len(paths)} successful")
 
 
+# ----------------------------------------------------------------------------- certificate
+CERT_EPISODES = 200  # probe episodes per task (the issue asks for at least 200)
+CERT_SEED = 10_000  # probe episodes use reset seeds CERT_SEED + i, apart from the table's 0..49
+CERT_FOLDS = 5
+RIDGE_ALPHAS = np.logspace(-3, 3, 13)  # ridge strengths, relative to the kernel's mean diagonal
+MODALITIES = ("camera", "state", "touch")
+PROBES = ("ridge", "rbf")
+
+
+def _modality(obs, env):
+    """The flat feature vector of each observation stream."""
+    return {"camera": obs["rgb"].reshape(-1), "state": obs["state"][env.state_mask],
+            "touch": obs["tactile"].reshape(-1)}
+
+
+def blind_rollouts(task, episodes, seed=CERT_SEED, max_steps=None):
+    """Tactile-blind expert episodes, whose actions do not depend on the hidden answer.
+
+    Returns ({modality: (T, N, D) float32}, hidden (N, V), hidden names, categorical flags).
+    Every episode runs all max_steps, past success: an episode cut short at its success would
+    show the outcome (which depends on the hidden answer) by when it stops."""
+    env = envs.make(task, max_steps=max_steps)
+    feats, hidden = {m: [] for m in MODALITIES}, []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        hidden.append(env.hidden())
+        policy = envs.expert_policy(env, blind=True)
+        seq = [_modality(obs, env)]
+        for _ in range(env.max_steps):
+            obs, *_ = env.step(policy(obs))
+            seq.append(_modality(obs, env))
+        for m in MODALITIES:
+            feats[m].append(np.stack([f[m] for f in seq]))
+    env.close()
+    feats = {m: np.stack(v, axis=1).astype(np.float32) for m, v in feats.items()}  # (T, N, D)
+    names = list(hidden[0])
+    categorical = [isinstance(hidden[0][k], (int, np.integer)) for k in names]
+    return feats, np.array([[h[k] for k in names] for h in hidden], float), names, categorical
+
+
+def _kernels(x):
+    """Linear and RBF kernels of standardised features (statistics over all episodes: no labels
+    are used). x: (N, D) -> {probe: (N, N)}."""
+    std = x.std(0)
+    z = (x - x.mean(0)) / np.where(std > 1e-8, std, 1.0)
+    lin = z @ z.T / z.shape[1]
+    sq = np.diag(lin)
+    d2 = np.maximum(sq[:, None] + sq[None] - 2 * lin, 0)
+    scale = np.median(d2[d2 > 0]) if (d2 > 0).any() else 1.0  # median heuristic bandwidth
+    return {"ridge": lin, "rbf": np.exp(-d2 / scale)}
+
+
+def kernel_ridge_predict(k, y, folds=CERT_FOLDS):
+    """Out-of-fold predictions of kernel ridge regression, y (N, V) -> (N, V).
+
+    Dual closed form, (K + alpha I)^-1 on centred targets; alpha is chosen in each training
+    fold by its exact leave-one-out error (an inner cross-validation). A linear kernel of
+    standardised pixels is the ridge probe on raw pixels."""
+    n = len(y)
+    pred = np.zeros_like(y)
+    for f in range(folds):
+        test = np.arange(n) % folds == f
+        tr = ~test
+        ktr, ytr = k[np.ix_(tr, tr)], y[tr] - y[tr].mean(0)
+        evals, evecs = np.linalg.eigh(ktr)
+        best = None
+        for alpha in RIDGE_ALPHAS * max(np.mean(np.diag(ktr)), 1e-12):
+            # hat matrix H = K (K + alpha I)^-1 in the eigenbasis; LOO residual r / (1 - H_ii)
+            h = (evecs * (evals / (evals + alpha))) @ evecs.T
+            loo = (ytr - h @ ytr) / (1 - np.diag(h))[:, None]
+            if best is None or np.mean(loo ** 2) < best[0]:
+                best = (np.mean(loo ** 2), alpha)
+        coef = np.linalg.solve(ktr + best[1] * np.eye(tr.sum()), ytr)
+        pred[test] = k[np.ix_(test, tr)] @ coef + y[tr].mean(0)
+    return pred
+
+
+def r2_score(y, pred):
+    """Pooled out-of-fold R^2 per column."""
+    sst = ((y - y.mean(0)) ** 2).sum(0)
+    return 1 - ((y - pred) ** 2).sum(0) / np.maximum(sst, 1e-12)
+
+
+def kernel_ridge_r2(k, y, folds=CERT_FOLDS):
+    return r2_score(y, kernel_ridge_predict(k, y, folds))
+
+
+def probe_table(feats, hidden, categorical):
+    """Best-time-step scores per (modality, probe): {(modality, probe): (V,) R^2} and, for
+    categories, {(modality, probe, "acc"): (V,) accuracy} (NaN for continuous variables). A
+    category becomes its one-hot columns; its R^2 is their mean and its accuracy the argmax's.
+    """
+    targets = []
+    for v, cat in enumerate(categorical):
+        col = hidden[:, v]
+        targets.append((col[:, None] == np.unique(col)[None]).astype(float) if cat
+                       else col[:, None])
+    out = {}
+    for m in MODALITIES:
+        r2 = np.full((len(PROBES), len(targets)), -np.inf)
+        acc = np.full((len(PROBES), len(targets)), np.nan)
+        for x in feats[m]:  # one time step: (N, D)
+            kernels = _kernels(x)
+            for p, probe in enumerate(PROBES):
+                for v, y in enumerate(targets):
+                    pred = kernel_ridge_predict(kernels[probe], y)
+                    r2[p, v] = max(r2[p, v], r2_score(y, pred).mean())
+                    if categorical[v]:
+                        hit = np.mean(pred.argmax(1) == y.argmax(1))
+                        acc[p, v] = np.fmax(acc[p, v], hit)
+        for p, probe in enumerate(PROBES):
+            out[m, probe], out[m, probe, "acc"] = r2[p], acc[p]
+    return out
+
+
+def success_rate(task, seeds, blind):
+    env = envs.make(task)
+    ok = sum(rollout(env, seed, blind)[0] for seed in range(seeds))
+    env.close()
+    return ok
+
+
+def certificate(tasks, episodes, seeds):
+    """Per task and hidden variable: best-step probe R^2 from camera, state and touch along
+    tactile-blind expert rollouts; expert and blind success on the table's seeds."""
+    print(f"R^2 of 5-fold cross-validated probes, best time step, {episodes} tactile-blind "
+          f"episodes per task (seeds {CERT_SEED}..); ridge = linear on standardised raw "
+          f"pixels/state, rbf = RBF kernel ridge; success on seeds 0..{seeds - 1}")
+    cols = " ".join(f"{m + ' ' + p:>12s}" for m in MODALITIES for p in PROBES)
+    print(f"{'task':7s} {'touch?':6s} {'variable':9s} {cols} {'expert':>7s} {'blind':>7s}")
+    for task in tasks:
+        t0 = time.perf_counter()
+        feats, hidden, names, categorical = blind_rollouts(task, episodes)
+        table = probe_table(feats, hidden, categorical)
+        expert, blind = success_rate(task, seeds, False), success_rate(task, seeds, True)
+        touch = "yes" if envs.TASKS[task].needs_touch else "no"
+        for v, name in enumerate(names):
+            cells = " ".join(f"{table[m, p][v]:12.2f}" for m in MODALITIES for p in PROBES)
+            print(f"{task:7s} {touch:6s} {name:9s} {cells} {expert:4d}/{seeds} {blind:4d}/{seeds}")
+            if categorical[v]:
+                cells = " ".join(f"{table[m, p, 'acc'][v]:12.2f}" for m in MODALITIES
+                                 for p in PROBES)
+                chance = np.max(np.unique(hidden[:, v], return_counts=True)[1]) / episodes
+                print(f"{'':7s} {'':6s} {'accuracy':9s} {cells}  (chance {chance:.2f})")
+        print(f"        ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+
 # ----------------------------------------------------------------------------- pictures
 
 
@@ -241,10 +390,12 @@ def pictures(task, out, seed=0, columns=6):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("command", nargs="?", default="model",
-                   choices=("model", "table", "env-speed", "random", "collect", "video"))
+                   choices=("model", "table", "env-speed", "random", "collect", "video",
+                            "certificate"))
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--task", default="peg", choices=sorted(envs.TASKS))
+    p.add_argument("--tasks", default=None, help="certificate: comma-separated (default: all)")
     p.add_argument("--seeds", type=int, default=50)
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--episodes", type=int, default=None)
@@ -258,6 +409,9 @@ def main(argv=None):
         speed(a.steps)
     elif a.command == "random":
         random_episodes(a.episodes or 1000)
+    elif a.command == "certificate":
+        tasks = a.tasks.split(",") if a.tasks else list(envs.TASKS)
+        certificate(tasks, a.episodes or CERT_EPISODES, a.seeds)
     elif a.command == "collect":
         collect_time(a.task, a.episodes or 100, os.path.join(a.out, f"demos_{a.task}"))
     else:

@@ -10,8 +10,11 @@ Conventions (all tasks)
           env.action_mask (8,) bool marks the dims a task uses; slot 8 pads the model's D_a = 8.
   obs     rgb (H, W, 3) uint8, [front | wrist] views; tactile (Ht, Wt, 3) uint8, [left | right]
           pads; state (8,) float32 [x, y, z, roll, pitch, yaw, opening, 0] (m, rad, m) with
-          env.state_mask (8,) bool. Defaults rgb 32x64, tactile 32x64; 160x320 is the paper's.
-  info    normal_force (2,) N, slip (2,) m/s, shear (2, 2) m (u right, v down on each pad),
+          env.state_mask (8,) bool: the commanded targets (opening: both fingers' commanded
+          distances from the centre line, negative when squeezing past it), not the loaded
+          joints. Defaults rgb 32x64, tactile 32x64; 160x320 is the paper's.
+  info    normal_force (2,) N, slip (2,) m/s (the object's slide over each pad), shear (2, 2) m
+          (marker shift: slide plus the gel's stretch under load, u right, v down on each pad),
           depth (2, TAXELS, TAXELS) m, success bool.
   timing  every task: CONTROL_HZ = 10 control steps (= video and tactile frames) per second,
           SUBSTEPS physics steps of TIMESTEP_S each; env.max_steps bounds an episode.
@@ -21,15 +24,18 @@ Conventions (all tasks)
           env.step(action) -> (obs, reward, terminated, truncated, info), reward = success,
           terminated on success. The same seed replays the same episode bit for bit.
 
-Tasks (TASKS; what only touch reveals -> what the tactile-blind expert assumes instead)
+Tasks (TASKS in tasks.py; env.hidden() gives what only touch reveals, and the tactile-blind
+expert assumes instead)
   peg     grasped square peg, 1.5 mm clearance; in-hand offset and tilt -> centred, aligned.
   usb     flat plug, 0.8 mm clearance, socket turned up to 0.5 rad; in-hand offset and tilt.
-  power   polarised two-prong plug; the socket turned up to 90 deg, either way round (the
-          polarity is too fine for the camera, felt on contact) -> nominal polarity.
-  lift    fragile box of unknown mass and friction: slips if gripped too weakly, crushed above
-          3.5 N per pad -> the grip of the nominal (light, grippy) object.
-  sort    look-alike boxes of three stiffnesses, one bin each -> the medium one.
-  search  dim light and camera noise; the box lies anywhere in a 10 cm region -> its centre.
+  power   two-prong plug, socket turned up to 90 deg either way round (marked, visible);
+          in-hand offset and tilt.
+  lift    fragile box of unknown mass: slips if gripped too weakly, fails above 1.6x the
+          grip its weight needs -> the grip for the heaviest box.
+  sort    look-alike boxes of three weights, one bin each -> the medium one.
+  search  a table-coloured box in the dark, anywhere along a 5 cm line, to be put in a tight
+          tray -> the line's centre.
+  pick    control task (needs_touch False): a box in plain view, picked up.
 """
 import functools
 import glob
@@ -49,7 +55,9 @@ STATE_DIM = 8
 MAX_STEP_M = 0.01  # xyz displacement of the target per control step at |a| = 1
 MAX_TURN_RAD = 0.1  # pitch / yaw rotation of the target per control step at |a| = 1
 LEASH_M, LEASH_RAD = 0.02, 0.2  # targets stay this close to the joints, so forces stay bounded
+VERSION = 2  # of the tasks and sensors; cached demos are keyed by it, so bump it on a change
 TIMESTEP_S = 0.004
+NOSLIP_ITERATIONS = 30  # suppress the creep of soft friction, which moves a held box by its load
 CONTROL_HZ = 10
 SUBSTEPS = round(1.0 / (CONTROL_HZ * TIMESTEP_S))
 SETTLE_STEPS = 50  # physics steps after a reset so a grasped object comes to rest
@@ -64,7 +72,10 @@ FINGER_KP = 300.0  # N/m: the grip force per metre of finger overlap
 TAXELS = 20  # taxel grid per pad (TAXELS x TAXELS)
 DEPTH_REF_M = 0.002  # depth that maps to the full imprint height in the image
 SHEAR_MAX_M = 0.002  # markers saturate here: beyond it the gel slips instead of stretching
+GEL_SHEAR_M_PER_N = 0.001  # marker shift per newton of tangential load (the gel's compliance)
 CONTACT_N = 0.05  # a pad is in contact above this normal force
+GEL_SOLIMP = "0.2 0.95 0.004"  # wide: penetration grows with force (a deeper imprint)
+GUARD_X_M = 0.026  # the finger guard's plane, in front of the widest in-hand offset
 OBJ_ARMATURE = 5e-5  # kg m^2 on a picked object's free joint: keeps light boxes stable
 WORKSPACE_M = np.array([[-0.2, -0.2, 0.012], [0.2, 0.2, 0.3]])  # TCP target limits
 
@@ -78,7 +89,8 @@ def _header_xml(dim):
     light = 0.12 if dim else 0.6  # dim=True darkens the scene (camera noise is added too)
     return f"""
 <compiler angle="radian" autolimits="true"/>
-<option timestep="{TIMESTEP_S}" integrator="implicitfast" cone="elliptic" impratio="10"/>
+<option timestep="{TIMESTEP_S}" integrator="implicitfast" cone="elliptic" impratio="10"
+        noslip_iterations="{NOSLIP_ITERATIONS}"/>
 <visual>
   <quality shadowsize="0" offsamples="0"/>
   <headlight ambient="{light / 3:.3f} {light / 3:.3f} {light / 3:.3f}"
@@ -89,7 +101,7 @@ def _header_xml(dim):
   <geom friction="0.8 0.01 0.001" solref="0.01 1"/>
   <default class="pad">
     <!-- wide solimp: penetration grows with force, so a harder press leaves a deeper imprint -->
-    <geom friction="1.2 0.02 0.001" condim="4" solimp="0.2 0.95 0.004" solref="0.01 1"
+    <geom friction="1.2 0.02 0.001" condim="4" solimp="{GEL_SOLIMP}" solref="0.01 1"
           rgba="0.85 0.85 0.8 1"/>
   </default>
 </default>
@@ -138,6 +150,10 @@ def _gripper_xml():
         <geom name="palm" type="box" pos="0 0 0.07" size="0.02 0.06 0.008" mass="0.3"
               rgba="0.3 0.3 0.35 1"/>
         <camera name="wrist" pos="0.07 0 0.08" xyaxes="0 1 0 -0.12 0 0.07" fovy="70"/>
+        <!-- Finger guard: hides the grasped part from the wrist camera as a finger housing
+             would (the socket or table around it stays in view); visual only. -->
+        <geom name="guard" type="box" pos="{GUARD_X_M} 0 0.022" size="0.002 0.014 0.037"
+              contype="0" conaffinity="0" mass="0" rgba="0.3 0.3 0.35 1"/>
         {_finger_xml("left", 1)}
         {_finger_xml("right", -1)}
       </body>
@@ -146,8 +162,10 @@ def _gripper_xml():
 
 
 def _actuator_xml():
-    slide = 'kp="2000" kv="90" forcerange="-40 40"'
-    hinge = 'kp="20" kv="0.9" forcerange="-3 3"'
+    # Stiff, as an industrial arm: a held load or a contact moves the joints by a tenth of a
+    # millimetre or less, below a camera pixel, so the cameras cannot read the load either.
+    slide = 'kp="20000" kv="280" forcerange="-40 40"'
+    hinge = 'kp="200" kv="3" forcerange="-3 3"'
     finger = f'kp="{FINGER_KP}" kv="10" forcerange="-20 20"'
     return f"""
 <actuator>
@@ -187,11 +205,12 @@ def box_xml(name, pos, size, rgba, **attrs):
     return f'<geom name="{name}" type="box" pos="{p}" size="{s}" rgba="{rgba}" {extra}/>'
 
 
-def socket_xml(name, slots, depth, outer=0.04, rgba="0.2 0.35 0.8 1"):
+def socket_xml(name, slots, depth, outer=0.04, rgba="0.2 0.35 0.8 1", extra=""):
     """A static block of half size `outer` with rectangular through-slots down to the table.
 
     slots: [(centre_x, half_x, half_y)], sorted by x, centred on y = 0. The block is tiled by
-    full-width boxes between the slots and two boxes beside each slot.
+    full-width boxes between the slots and two boxes beside each slot. extra: more geoms of
+    the block's body (a marking).
     """
     geoms, x0, z = [], -outer, depth / 2
     for i, (cx, hx, hy) in enumerate(slots):
@@ -204,7 +223,7 @@ def socket_xml(name, slots, depth, outer=0.04, rgba="0.2 0.35 0.8 1"):
         x0 = cx + hx
     geoms.append(box_xml(f"{name}_end", ((x0 + outer) / 2, 0, z), ((outer - x0) / 2, outer, z),
                          rgba))
-    return f'<body name="{name}">{"".join(geoms)}</body>'
+    return f'<body name="{name}">{"".join(geoms)}{extra}</body>'
 
 
 # ----------------------------------------------------------------------------- tactile image
@@ -341,7 +360,7 @@ class TactileEnv(gymnasium.Env):
         self._anchors = [None, None]
         self.peak_force = 0.0  # largest pad force at a control step this episode
         self._shear = np.zeros((2, 2))
-        self._prev_shear = np.zeros((2, 2))
+        self._slide = np.zeros((2, 2))  # the object's slide over each pad since contact began
         self._contact_info()
         obs = self._obs()
         return obs, self._info()
@@ -401,6 +420,7 @@ class TactileEnv(gymnasium.Env):
         """Normal force per pad, the body it touches, and the gel shear since contact began."""
         m, d = self.model, self.data
         force = np.zeros(2)
+        load = np.zeros((2, 3))  # tangential force of the object on each pad, world frame
         touched = [None, None]
         best = np.zeros(2)
         f6 = np.zeros(6)
@@ -410,29 +430,37 @@ class TactileEnv(gymnasium.Env):
                 if pad["geom"] in (c.geom1, c.geom2):
                     mujoco.mj_contactForce(m, d, i, f6)
                     force[k] += f6[0]
+                    sign = 1.0 if c.geom2 == pad["geom"] else -1.0  # f6 acts on geom2
+                    load[k] += sign * (f6[1] * c.frame[3:6] + f6[2] * c.frame[6:9])
                     other = c.geom2 if c.geom1 == pad["geom"] else c.geom1
                     if f6[0] > best[k]:
                         best[k], touched[k] = f6[0], m.geom_bodyid[other]
-        self._prev_shear = self._shear.copy()
+        prev_slide = self._slide.copy()
         hand_mat = d.body("hand").xmat.reshape(3, 3)
+        load_uv = (load @ hand_mat) * [1, 0, -1]  # hand frame: u = +x, v = -z
+        self.shear_force = load_uv[:, [0, 2]] * (force >= CONTACT_N)[:, None]
         for k, pad in enumerate(self._pads):
             if force[k] < CONTACT_N or touched[k] is None:
                 self._anchors[k] = None  # markers return to rest when contact ends
-                self._shear[k] = 0.0
+                self._shear[k] = self._slide[k] = 0.0
                 continue
             b, centre = touched[k], d.geom(pad["geom"]).xpos
             if self._anchors[k] is None or self._anchors[k][0] != b:
                 # Anchor one gel point to the object and one to the pad at contact onset.
                 self._anchors[k] = (b, self._to_local(b, centre),
                                     self._to_local(pad["body"], centre))
-                self._prev_shear[k] = 0.0
+                prev_slide[k] = 0.0
             _, p_obj, p_pad = self._anchors[k]
             rel = self._to_world(b, p_obj) - self._to_world(pad["body"], p_pad)
             local = hand_mat.T @ rel  # hand frame: u = +x, v = -z
-            self._shear[k] = np.clip([local[0], -local[2]], -SHEAR_MAX_M, SHEAR_MAX_M)
+            # The gel stretches with the load it carries, and slides with the object.
+            self._slide[k] = [local[0], -local[2]]
+            stretch = self._slide[k] + GEL_SHEAR_M_PER_N * self.shear_force[k]
+            self._shear[k] = np.clip(stretch, -SHEAR_MAX_M, SHEAR_MAX_M)
         self.normal_force = force
         self.peak_force = max(getattr(self, "peak_force", 0.0), float(force.max()))
-        self.slip = np.linalg.norm(self._shear - self._prev_shear, axis=1) * CONTROL_HZ
+        # Slip: how fast the object slides over the gel (past the markers' range too).
+        self.slip = np.linalg.norm(self._slide - prev_slide, axis=1) * CONTROL_HZ
 
     def _to_local(self, body, p):
         d = self.data
@@ -453,11 +481,20 @@ class TactileEnv(gymnasium.Env):
                 "state": self.proprio()}
 
     def proprio(self):
+        """What a position-controlled arm reports: its commanded joint targets. The joints
+        themselves deflect under a held load by amounts no real encoder would resolve, and the
+        fingers stop wherever the object's width and softness let them; both would leak what
+        only touch should reveal."""
+        q = dict(zip(GRIPPER_JOINTS, self.target))
         d = self.data
-        q = {j: d.qpos[a] for j, a in self._qadr.items()}
-        opening = d.joint("finger_left").qpos[0] + d.joint("finger_right").qpos[0]
+        opening = d.actuator("finger_left").ctrl[0] + d.actuator("finger_right").ctrl[0]
         return np.array([q["x"], q["y"], q["z"], 0.0, q["pitch"], q["yaw"], opening, 0.0],
                         dtype=np.float32)
+
+    def hidden(self):
+        """The episode's hidden variables: what only touch should reveal and what the expert's
+        labels depend on, as {name: float} (categories as int)."""
+        return self.task.hidden(self.state)
 
     def render_rgb(self, noise=True):
         h, w = self.rgb_size
@@ -519,22 +556,6 @@ class TactileEnv(gymnasium.Env):
         return self.data.body("hand").xmat.reshape(3, 3).copy()
 
 
-# ----------------------------------------------------------------------------- tasks
-def _quat_y(angle):
-    return np.array([np.cos(angle / 2), 0.0, np.sin(angle / 2), 0.0])
-
-
-def _quat_z(angle):
-    return np.array([np.cos(angle / 2), 0.0, 0.0, np.sin(angle / 2)])
-
-
-EXPERT_GAIN = 0.6  # fraction of the error corrected per step; 1.0 overshoots the actuator lag
-
-
-def _clip_action(a):
-    return np.clip(np.asarray(a, dtype=np.float32), -1.0, 1.0)
-
-
 def grip_to_opening(grip):
     """Finger target (distance of each pad from the centre line, m) of a grip command."""
     return OPEN_MAX_M * (1.0 - grip) / 2.0 + CLOSED_M * (1.0 + grip) / 2.0
@@ -544,306 +565,7 @@ def opening_to_grip(opening):
     return float(np.clip((OPEN_MAX_M + CLOSED_M - 2 * opening) / (OPEN_MAX_M - CLOSED_M), -1, 1))
 
 
-class Task:
-    """A task: its bodies, randomisation, success test and privileged expert."""
-    name = ""
-    instruction = ""
-    max_steps = 50
-    action_dims = (0, 1, 2, 6)  # indices into [dx, dy, dz, droll, dpitch, dyaw, grip, pad]
-    always_dim = False
-
-    def objects_xml(self):
-        raise NotImplementedError
-
-    def sample(self, rng):
-        """Draw the episode's hidden and visible parameters (a dict)."""
-        raise NotImplementedError
-
-    def place(self, env, state):
-        raise NotImplementedError
-
-    def success(self, env):
-        raise NotImplementedError
-
-    def expert(self, env, blind):
-        raise NotImplementedError
-
-
-def _wrap(angle):
-    return (angle + np.pi) % (2 * np.pi) - np.pi
-
-
-def _gate(err, tol, width):
-    """1 below tol, 0 above tol + width, linear between: smooth 'close enough'."""
-    return float(np.clip(1 - (err - tol) / width, 0, 1))
-
-
-class InsertTask(Task):
-    """Insert a grasped plug into a socket. The plug starts grasped with a random in-hand offset
-    along the pads and tilt about the pad normal: a millimetre or two on the camera, but the
-    imprint's place and angle on the pads. The socket moves and turns a little (visible)."""
-    socket_depth_m = 0.025
-    insert_depth_m = 0.012  # success: the tip this far below the socket's top
-    socket_range_m = 0.03
-    hover_m = 0.012  # the tip waits this far above the socket until it is aligned
-
-    def __init__(self, name, instruction, plug, tip_z, slots, clearance_m, offset_max_m=0.008,
-                 tilt_max_rad=0.1, yaw_max_rad=0.0, polarised=False, max_steps=40):
-        self.name, self.instruction, self.max_steps = name, instruction, max_steps
-        self.plug = plug  # [(name, pos, half size)] boxes in the plug frame (its grasped part)
-        self.tip_z = tip_z  # the plug's lowest point on its axis, in its frame
-        self.slots = [(cx, hx + clearance_m, hy + clearance_m) for cx, hx, hy in slots]
-        self.offset_max_m, self.tilt_max_rad = offset_max_m, tilt_max_rad
-        self.yaw_max_rad, self.polarised = yaw_max_rad, polarised
-        self.grasp_half_m = plug[0][2][1]  # the first box is held between the pads
-        self.action_dims = (0, 1, 2, 4, 5, 6) if yaw_max_rad or polarised else (0, 1, 2, 4, 6)
-
-    def objects_xml(self):
-        boxes = "".join(box_xml(n, p, h, "0.9 0.5 0.1 1", mass="0.02") for n, p, h in self.plug)
-        return (socket_xml("socket", self.slots, self.socket_depth_m) +
-                f'<body name="plug"><freejoint name="plug"/>{boxes}</body>')
-
-    def sample(self, rng):
-        r = self.socket_range_m
-        return {"socket": rng.uniform(-r, r, 2),
-                "socket_yaw": rng.uniform(-self.yaw_max_rad, self.yaw_max_rad),
-                "flip": int(rng.integers(2)) if self.polarised else 0,  # hidden polarity
-                "start": rng.uniform(-0.015, 0.015, 2),
-                "offset": rng.uniform(-self.offset_max_m, self.offset_max_m),
-                "tilt": rng.uniform(-self.tilt_max_rad, self.tilt_max_rad),
-                "grip0": 1.0}
-
-    def place(self, env, s):
-        env.model.body("socket").pos[:] = [*s["socket"], 0.0]
-        env.model.body("socket").quat[:] = _quat_z(s["socket_yaw"] + np.pi * s["flip"])
-        tcp = np.array([*s["start"], self.socket_depth_m + 0.035 - self.tip_z])
-        env.set_gripper(tcp, opening=self.grasp_half_m - 0.0003)
-        env.set_free("plug", tcp + [s["offset"], 0, 0], _quat_y(s["tilt"]))
-
-    def tip(self, env):
-        b = env.data.body("plug")
-        return b.xpos + b.xmat.reshape(3, 3) @ [0, 0, self.tip_z]
-
-    def success(self, env):
-        tip, socket = self.tip(env), env.data.body("socket").xpos
-        inside = np.linalg.norm(tip[:2] - socket[:2]) < 0.005
-        return bool(inside and tip[2] < self.socket_depth_m - self.insert_depth_m)
-
-    def expert(self, env, blind):
-        s = env.state
-        yaw_goal = s["socket_yaw"] + (0.0 if blind else np.pi * s["flip"])
-
-        def act(obs):
-            hand, frame = env.hand_mat(), env.data.body("yaw_link").xmat.reshape(3, 3)
-            if blind:  # nominal grasp: the plug centred on the pads and aligned with the hand
-                tip, axis = env.tcp() + hand @ [0, 0, self.tip_z], hand[:, 2]
-            else:
-                tip, axis = self.tip(env), env.data.body("plug").xmat.reshape(3, 3)[:, 2]
-            local = frame.T @ axis
-            tilt = np.arctan2(local[0], local[2])  # plug axis from vertical, about hand y
-            yaw_err = _wrap(yaw_goal - env.data.joint("yaw").qpos[0])
-            err = env.data.body("socket").xpos[:2] - tip[:2]
-            # Smooth gate: hover above the socket until aligned, then go down (no mode switch).
-            aligned = (_gate(np.linalg.norm(err), 0.0005, 0.002) * _gate(abs(tilt), 0.01, 0.03)
-                       * _gate(abs(yaw_err), 0.01, 0.03))
-            z_goal = self.socket_depth_m + self.hover_m - aligned * (self.hover_m + 0.02)
-            move = EXPERT_GAIN * np.array([err[0], err[1], z_goal - tip[2]]) / MAX_STEP_M
-            return _clip_action([*move, 0, -EXPERT_GAIN * tilt / MAX_TURN_RAD,
-                                 EXPERT_GAIN * yaw_err / MAX_TURN_RAD, 1])
-        return act
-
-
-class PickTask(Task):
-    """A box on the table grasped from above; lift, sort and search differ in what is hidden.
-    Its expert is a small state machine: approach, descend, close, lift (carry, lower,
-    release)."""
-    obj_half = (0.012, 0.015, 0.03)  # narrower than a pad, so the imprint has edges
-    lift_z_m = 0.1  # TCP height of the lift
-    place_z_m = 0.065  # TCP height when releasing over a bin
-    grip_n = 2.0  # normal force per pad of the expert's grasp
-
-    def objects_xml(self):
-        geom = box_xml("obj", (0, 0, 0), self.obj_half, "0.8 0.75 0.2 1", mass="0.1",
-                       priority="1")  # priority: the object's friction and softness rule
-        joint = f'<joint name="obj" type="free" armature="{OBJ_ARMATURE}"/>'
-        return f'<body name="obj">{joint}{geom}</body>'
-
-    def place(self, env, s):
-        env.set_gripper([*s["start"], self.lift_z_m])
-        env.set_free("obj", [*s["obj"], self.obj_half[2]])
-
-    def grip_for(self, force_n):
-        """Grip command whose position target squeezes the object with force_n per pad."""
-        return opening_to_grip(self.obj_half[1] - force_n / FINGER_KP)
-
-    def held(self, env):
-        """Lifted and still between the pads (not slid down them)."""
-        tcp, obj = env.tcp(), env.data.body("obj").xpos
-        return bool(tcp[2] > self.lift_z_m - 0.015 and abs(obj[2] - tcp[2]) < 0.01
-                    and env.normal_force.min() > CONTACT_N)
-
-    def plan(self, env, blind):
-        """(grasp xy, grip force per pad, place xy or None) the expert acts on."""
-        raise NotImplementedError
-
-    def expert(self, env, blind):
-        xy, force, place_xy = self.plan(env, blind)
-        grip = self.grip_for(force)
-        grasp_z = self.obj_half[2]
-        mem = {"phase": "approach", "k": 0}
-
-        def act(obs):
-            tcp, p = env.tcp(), mem["phase"]
-            goal, g = np.array([*xy, grasp_z + 0.05]), -1.0
-            if p == "approach" and np.linalg.norm(tcp[:2] - xy) < 0.003:
-                p = "descend"
-            if p == "descend":
-                goal[2] = grasp_z
-                if abs(tcp[2] - grasp_z) < 0.003:
-                    p = "close"
-            if p == "close":
-                goal[2], g, mem["k"] = grasp_z, grip, mem["k"] + 1
-                if mem["k"] > 4:
-                    p = "lift"
-            if p == "lift":
-                goal[2], g = self.lift_z_m, grip
-                if place_xy is not None and tcp[2] > self.lift_z_m - 0.01:
-                    p = "carry"
-            if p in ("carry", "lower", "release"):
-                goal, g = np.array([*place_xy, self.lift_z_m]), grip
-                if p == "carry" and np.linalg.norm(tcp[:2] - place_xy) < 0.004:
-                    p = "lower"
-                if p in ("lower", "release"):
-                    goal[2] = self.place_z_m
-                    if abs(tcp[2] - self.place_z_m) < 0.004:
-                        p = "release"
-                if p == "release":
-                    g = -1.0
-            mem["phase"] = p
-            move = EXPERT_GAIN * (goal - tcp) / MAX_STEP_M
-            return _clip_action([*move, 0, 0, 0, g])
-        return act
-
-
-class LiftTask(PickTask):
-    """Lift a fragile object of unknown mass and friction: too weak a grip lets it slip (the
-    markers show it), too strong crushes it (success needs every pad force <= CRUSH_N)."""
-    name = "lift"
-    instruction = "lift the object without crushing or dropping it"
-    max_steps = 40
-    crush_n = 3.5
-    mass_kg, friction = (0.05, 0.2), (0.35, 1.0)
-    nominal = (0.08, 0.8)  # the catalogue object a blind policy assumes
-
-    def sample(self, rng):
-        return {"obj": rng.uniform(-0.02, 0.02, 2), "start": rng.uniform(-0.02, 0.02, 2),
-                "mass": rng.uniform(*self.mass_kg), "mu": rng.uniform(*self.friction)}
-
-    def place(self, env, s):
-        b, (hx, hy, hz) = env.model.body("obj"), self.obj_half
-        b.mass[0] = s["mass"]
-        b.inertia[:] = s["mass"] / 3 * np.array([hy**2 + hz**2, hx**2 + hz**2, hx**2 + hy**2])
-        env.model.geom("obj").friction[0] = s["mu"]
-        super().place(env, s)
-
-    def need_n(self, mass, mu):
-        return 1.3 * mass * 9.81 / (2 * mu) + 0.2  # friction of two pads holds the weight
-
-    def plan(self, env, blind):
-        s = env.state
-        force = self.need_n(*self.nominal) if blind else self.need_n(s["mass"], s["mu"])
-        return env.data.body("obj").xpos[:2].copy(), min(force, self.crush_n - 0.4), None
-
-    def success(self, env):
-        return self.held(env) and env.peak_force <= self.crush_n
-
-
-class SortTask(PickTask):
-    """Look-alike objects of three stiffnesses: grasp, feel how far the gel sinks in, and place
-    the object in the matching bin (soft: red, at -x; medium: green, at +y; hard: blue, at +x).
-    A blind policy assumes the nominal (medium) object."""
-    name = "sort"
-    instruction = ("put the object in the red bin if it is soft, the green bin if it is medium, "
-                   "the blue bin if it is hard")
-    max_steps = 60
-    bin_m = 0.11
-    # (solref, solimp, bin centre, bin colour) per class; the object's contact params rule.
-    classes = {"soft": ("0.03 1", "0.1 0.9 0.01", (-bin_m, 0), "0.8 0.2 0.2 1"),
-               "medium": ("0.015 1", "0.5 0.95 0.004", (0, bin_m), "0.2 0.7 0.2 1"),
-               "hard": ("0.01 1", "0.95 0.99 0.001", (bin_m, 0), "0.2 0.3 0.8 1")}
-
-    def objects_xml(self):
-        bins = "".join(self._bin_xml(n, c[2], c[3]) for n, c in self.classes.items())
-        return super().objects_xml() + bins
-
-    @staticmethod
-    def _bin_xml(name, xy, rgba, half=0.04, wall=0.004, height=0.015):
-        geoms = [box_xml(f"bin_{name}_floor", (0, 0, 0.002), (half, half, 0.002), rgba)]
-        for i, (px, py, sx, sy) in enumerate(((half, 0, wall, half), (-half, 0, wall, half),
-                                              (0, half, half, wall), (0, -half, half, wall))):
-            geoms.append(box_xml(f"bin_{name}_{i}", (px, py, height), (sx, sy, height), rgba))
-        return f'<body name="bin_{name}" pos="{xy[0]} {xy[1]} 0">{"".join(geoms)}</body>'
-
-    def sample(self, rng):
-        return {"obj": rng.uniform(-0.01, 0.01, 2), "start": rng.uniform(-0.02, 0.02, 2),
-                "kind": list(self.classes)[int(rng.integers(len(self.classes)))]}
-
-    def place(self, env, s):
-        solref, solimp = self.classes[s["kind"]][:2]
-        g = env.model.geom("obj")
-        g.solref[:] = [float(v) for v in solref.split()]
-        g.solimp[:3] = [float(v) for v in solimp.split()]
-        super().place(env, s)
-
-    def plan(self, env, blind):
-        kind = "medium" if blind else env.state["kind"]
-        place = np.array(self.classes[kind][2], dtype=float)
-        return env.data.body("obj").xpos[:2].copy(), self.grip_n, place
-
-    def success(self, env):
-        obj = env.data.body("obj").xpos
-        goal = np.array(self.classes[env.state["kind"]][2])
-        return bool(np.all(np.abs(obj[:2] - goal) < 0.035) and obj[2] < 0.04
-                    and env.normal_force.max() < CONTACT_N)
-
-
-class SearchTask(PickTask):
-    """Find and lift an object somewhere in a marked region, in dim light with a noisy camera:
-    its place is known only roughly (the region), the pads feel where it is."""
-    name = "search"
-    instruction = "find the object in the dark region and lift it"
-    max_steps = 40
-    always_dim = True
-    region_m = 0.05
-
-    def sample(self, rng):
-        return {"obj": rng.uniform(-self.region_m, self.region_m, 2),
-                "start": rng.uniform(-0.02, 0.02, 2)}
-
-    def plan(self, env, blind):
-        xy = np.zeros(2) if blind else env.data.body("obj").xpos[:2].copy()
-        return xy, self.grip_n, None
-
-    def success(self, env):
-        return self.held(env)
-
-
-TASKS = {t.name: t for t in (
-    InsertTask("peg", "insert the peg into the hole",
-               plug=[("peg", (0, 0, 0), (0.01, 0.01, 0.03))], tip_z=-0.03,
-               slots=[(0.0, 0.01, 0.01)], clearance_m=0.0015),
-    InsertTask("usb", "plug the usb connector into the port",
-               plug=[("usb", (0, 0, 0), (0.012, 0.004, 0.03))], tip_z=-0.03,
-               slots=[(0.0, 0.012, 0.004)], clearance_m=0.0008, offset_max_m=0.006,
-               yaw_max_rad=0.5, max_steps=50),
-    InsertTask("power", "plug the power plug into the socket the right way round",
-               plug=[("housing", (0, 0, 0), (0.012, 0.008, 0.015)),
-                     ("prong_narrow", (-0.006, 0, -0.023), (0.0015, 0.003, 0.008)),
-                     ("prong_wide", (0.006, 0, -0.023), (0.003, 0.003, 0.008))],
-               tip_z=-0.031, slots=[(-0.006, 0.0015, 0.003), (0.006, 0.003, 0.003)],
-               clearance_m=0.001, offset_max_m=0.006, yaw_max_rad=np.pi / 2, polarised=True,
-               max_steps=70),
-    LiftTask(), SortTask(), SearchTask())}
+from tasks import TASKS  # noqa: E402 (tasks.py builds its scenes with the helpers above)
 
 
 def make(name, **options):

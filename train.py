@@ -48,7 +48,8 @@ def demos(task: str, episodes: int, seed: int, size: tuple) -> list:
     that was killed resumes where it stopped)."""
     import envs
 
-    out = os.path.join(DATA_DIR, f"{task}-{episodes}ep-seed{seed}-{size[0]}x{size[1]}")
+    out = os.path.join(DATA_DIR, f"{task}-v{envs.VERSION}-{episodes}ep-seed{seed}-"
+                                 f"{size[0]}x{size[1]}")
     paths = sorted(glob.glob(os.path.join(out, "*.npz")))
     if len(paths) != episodes:
         paths = envs.collect(task, episodes, seed, out, rgb_size=size, tactile_size=size)
@@ -421,7 +422,9 @@ def main(argv=None):
 
     # 2. The VAE stand-in, pretrained once per data set and preset, then frozen.
     model = TactileWAM(cfg).to(device)
-    tag = hashlib.sha1(json.dumps([tasks, args.episodes, args.seed, args.vae_steps,
+    import envs
+
+    tag = hashlib.sha1(json.dumps([tasks, envs.VERSION, args.episodes, args.seed, args.vae_steps,
                                    cfg.latent_channels, cfg.spatial_factor, cfg.vae_width,
                                    list(size)]).encode()).hexdigest()[:10]
     vae_path = os.path.join(DATA_DIR, f"vae-{args.preset}-{tag}.pt")
