@@ -25,7 +25,7 @@ VideoClean (Eq. 10) has two readings, `Config.videoclean_rule`:
              independent of touch at any depth (tested).
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -43,9 +43,28 @@ class TokenLayout:
     block: torch.Tensor  # (N,) long, causal block 0..C
     clean: torch.Tensor  # (N,) bool, a clean (context) copy rather than a noisy target
     frame: torch.Tensor  # (N,) long, latent frame for video/touch, chunk index for action, else -1
+    spans: dict = field(init=False, repr=False, compare=False)  # (group, clean) -> slice
+
+    def __post_init__(self):
+        # Each (group, clean) run is contiguous in the layouts the model builds, so it reads its
+        # tokens as a slice: a view, with no index tensors or data-dependent shapes per step.
+        self.spans = {}
+        for g in self.group.unique().tolist():
+            for c in (False, True):
+                idx = self.where(g, c).nonzero()[:, 0].tolist()
+                if idx:
+                    whole = idx == list(range(idx[0], idx[-1] + 1))
+                    self.spans[g, c] = slice(idx[0], idx[-1] + 1) if whole else None
 
     def __len__(self):
         return self.group.numel()
+
+    def span(self, group: int, clean: bool) -> slice:
+        """The tokens of `group`'s clean or noisy copies as a slice (empty if there are none)."""
+        hit = self.spans.get((group, clean), slice(0, 0))
+        if hit is None:
+            raise ValueError(f"the {GROUP_NAMES[group]} tokens ({clean=}) are not contiguous")
+        return hit
 
     def select(self, keep: torch.Tensor) -> "TokenLayout":
         return TokenLayout(self.group[keep], self.block[keep], self.clean[keep], self.frame[keep])

@@ -16,6 +16,7 @@ import argparse
 import glob
 import os
 import statistics
+import subprocess
 import time
 
 import cv2
@@ -23,10 +24,14 @@ import numpy as np
 import torch
 
 import envs
-from tactile_wam import Config, TactileWAM, count_parameters, example_batch
 
 PAPER_SIZE = (160, 320)  # (H, W) of the paper's video frames and tactile mosaics
 RUNAWAY_N = 200.0  # a pad force above this at a control step counts as a runaway contact
+
+
+BASELINE = "d0995ee"  # the model code before issue 9's speed work (losses as now)
+REFERENCE = "d08e8ba"  # the commit issue 9 measured (older losses), for reference
+CODE_FILES = ("tactile_wam.py", "attention.py", "proxy.py", "train.py")
 
 
 def median_ms(fn, repeats: int, warmup: int = 3) -> float:
@@ -40,9 +45,117 @@ def median_ms(fn, repeats: int, warmup: int = 3) -> float:
     return 1000 * statistics.median(times)
 
 
-def model_speed(args):
-    """Tiny training step (fp32, bf16) and policy calls with and without the cache."""
+def checkout(commit: str, root: str) -> str:
+    """The model files of `commit` in a folder of their own (`git show`, no work tree touched)."""
+    out = os.path.join(root, commit)
+    os.makedirs(out, exist_ok=True)
+    for name in CODE_FILES:
+        text = subprocess.run(["git", "show", f"{commit}:{name}"], capture_output=True, text=True,
+                              check=True, cwd=os.path.dirname(os.path.abspath(__file__))).stdout
+        with open(os.path.join(out, name), "w") as f:
+            f.write(text)
+    return out
+
+
+def tiny_setup(variant: str, batch_size: int):
+    """Model, batch with precomputed latents and fixed noise, as train.py sees them."""
+    from tactile_wam import Config, TactileWAM, example_batch
+
     torch.manual_seed(0)
+    cfg = Config.preset("tiny", variant=variant)
+    model = TactileWAM(cfg)
+    model.vae.freeze()
+    batch = example_batch(cfg, batch_size)
+    with torch.no_grad():
+        batch["video_latents"] = model.encode(batch["video"], cfg.image_size)[0]
+        if cfg.parts.tactile:
+            batch["tactile_latents"] = model.encode(batch["tactile"], cfg.tactile_size)[0]
+    return model, batch, model.draw_noise(batch_size, torch.Generator().manual_seed(0))
+
+
+def step_worker(args):
+    """One arm of `model`, run in its own process on the code in args.code: prints a JSON line
+    of step (or policy call) times, the first loss, FLOPs and the peak RSS."""
+    import json
+    import resource
+    import sys
+
+    sys.path.insert(0, args.code)
+    import train
+
+    torch.set_num_threads(args.threads)
+    model, batch, noise = tiny_setup(args.variant, args.batch_size)
+    out = {}
+    if args.worker == "step":
+        if hasattr(train, "make_optimizer"):
+            opt = train.make_optimizer(model, 1e-3)
+        else:  # d0995ee and older built the optimiser inline in main()
+            opt = torch.optim.AdamW(train.param_groups(model, 1e-5), lr=1e-3, betas=(0.95, 0.999),
+                                    eps=1e-8)
+        ema = {n: p.detach().clone() for n, p in model.named_parameters() if p.requires_grad}
+        trainable = [p for p in model.parameters() if p.requires_grad]
+
+        def step():  # the body of train.py's loop
+            loss, logs = model(batch, noise=noise)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(trainable, 1.0)
+            opt.step()
+            train.ema_update(ema, model, 0.999)
+            return loss
+
+        with torch.no_grad():
+            out["loss"] = model(batch, noise=noise)[0].item()
+        from torch.utils.flop_counter import FlopCounterMode
+
+        with FlopCounterMode(display=False) as flops:
+            step()
+        out["flops"] = flops.get_total_flops()
+        fn = step
+    else:
+        model.eval()
+        cfg, block = model.cfg, args.block
+        n = 1 + (block - 1) * cfg.frames_per_block
+        obs = {"video": batch["video"][:1, :n], "tactile": batch["tactile"][:1, :n],
+               "tactile_prev": batch["tactile_prev"][:1], "state": batch["state"][:1, block - 1],
+               "text_tokens": batch["text_tokens"][:1]}
+
+        def fn():
+            model.sample(obs, block, use_cache=args.worker == "policy-cached")
+    times = []
+    for i in range(args.warmup + args.repeats):
+        t = time.perf_counter()
+        fn()
+        if i >= args.warmup:
+            times.append(1000 * (time.perf_counter() - t))
+    out.update(ms=times, rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    print(json.dumps(out))
+
+
+def run_arm(code: str, worker: str, threads: int, variant: str, args, block: int = 1) -> dict:
+    import json
+    import sys
+
+    cmd = [sys.executable, os.path.abspath(__file__), "worker", "--worker", worker, "--code", code,
+           "--threads", str(threads), "--variant", variant, "--block", str(block),
+           "--repeats", str(args.repeats), "--batch-size", str(args.batch_size)]
+    done = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def matmul_peak(dtype, n: int = 2048, threads: int = 2) -> float:
+    """FLOP/s of an n^3 matmul on `threads` threads (the machine's practical peak)."""
+    torch.set_num_threads(threads)
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    return 2 * n**3 / (median_ms(lambda: a @ b, 5, warmup=2) / 1000)
+
+
+def model_speed(args):
+    """Tiny training step and policy calls against the baseline, arms alternated in rounds,
+    each in a fresh process; prints medians over every round and the ratios."""
+    import tempfile
+
+    from tactile_wam import Config, TactileWAM, count_parameters
 
     t = time.perf_counter()
     with torch.device("meta"):
@@ -50,42 +163,43 @@ def model_speed(args):
     print(f"full preset on meta: {count_parameters(full) / 1e9:.3f} B parameters "
           f"({count_parameters(full, backbone_only=True):,} in the Wan2.2 backbone), built in "
           f"{1000 * (time.perf_counter() - t):.0f} ms")
-
-    cfg = Config.preset("tiny")
-    model = TactileWAM(cfg)
-    model.vae.freeze()
-    batch = example_batch(cfg, args.batch_size)
-    with torch.no_grad():  # as train.py does: latents precomputed by the frozen VAE
-        batch["video_latents"] = model.encode(batch["video"], cfg.image_size)[0]
-        batch["tactile_latents"] = model.encode(batch["tactile"], cfg.tactile_size)[0]
-    opt = torch.optim.AdamW([q for q in model.parameters() if q.requires_grad], lr=1e-4)
-
-    def step(bf16=False):
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            loss, _ = model.loss(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-
-    print(f"tiny: {count_parameters(model) / 1e6:.2f} M parameters, {len(model.layout)} tokens, "
-          f"{torch.get_num_threads()} threads")
-    fp32 = median_ms(step, args.repeats)
-    bf16 = median_ms(lambda: step(True), args.repeats)
-    print(f"train step, batch {args.batch_size}: fp32 {fp32:.1f} ms ({1000 / fp32:.1f} steps/s), "
-          f"bf16 autocast {bf16:.1f} ms (x{fp32 / bf16:.2f})")
-
-    model.eval()
-    torch.set_num_threads(1)  # as eval.py: a batch of one is overhead-bound
-    for block in range(1, cfg.blocks + 1):
-        n = 1 + (block - 1) * cfg.frames_per_block
-        obs = {"video": batch["video"][:1, :n], "tactile": batch["tactile"][:1, :n],
-               "tactile_prev": batch["tactile_prev"][:1], "state": batch["state"][:1, block - 1],
-               "text_tokens": batch["text_tokens"][:1]}
-        cached = median_ms(lambda: model.sample(obs, block), args.repeats)
-        plain = median_ms(lambda: model.sample(obs, block, use_cache=False), args.repeats)
-        print(f"policy call, block {block}, {cfg.sample_steps} Euler steps, 1 thread: "
-              f"{cached:.1f} ms with the clean-past cache, {plain:.1f} ms without "
-              f"(x{plain / cached:.2f})")
+    print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at the start; "
+          f"{args.rounds} rounds of {args.repeats} timed steps per arm, arms alternated")
+    here, tmp = os.path.dirname(os.path.abspath(__file__)), tempfile.mkdtemp()
+    codes = {"now": here, BASELINE: checkout(BASELINE, tmp), REFERENCE: checkout(REFERENCE, tmp)}
+    arms = [("step", c, 1, "full") for c in codes] + [("step", "now", 2, "full")] + \
+        [("step", c, 1, "rgb") for c in ("now", BASELINE)] + \
+        [(w, c, 1, "full") for w in ("policy-cached", "policy-plain") for c in ("now", BASELINE)]
+    results = {arm: [] for arm in arms}
+    for _ in range(args.rounds):
+        for arm in arms:
+            worker, code, threads, variant = arm
+            results[arm].append(run_arm(codes[code], worker, threads, variant, args))
+    ms = {arm: statistics.median(t for r in rs for t in r["ms"]) for arm, rs in results.items()}
+    fp32, bf16 = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
+    print(f"matmul 2048^3 on 2 threads: fp32 {fp32 / 1e9:.0f} GFLOP/s, bf16 {bf16 / 1e9:.0f}")
+    for variant in ("full", "rgb"):
+        base = ms["step", BASELINE, 1, variant]
+        for code in codes:
+            arm = ("step", code, 1, variant)
+            if arm not in ms:
+                continue
+            first = results[arm][0]
+            rate = first["flops"] / (ms[arm] / 1000)
+            print(f"train step {variant:4s} batch {args.batch_size}, 1 thread, {code:7s}: "
+                  f"{ms[arm]:6.1f} ms ({1000 / ms[arm]:5.1f} steps/s, x{base / ms[arm]:.2f} vs "
+                  f"{BASELINE}), loss {first['loss']:.7f}, {first['flops'] / 1e9:.2f} GFLOP "
+                  f"-> {rate / 1e9:.0f} GFLOP/s = {100 * rate / fp32:.0f} % of fp32 peak, "
+                  f"{100 * rate / bf16:.0f} % of bf16; peak RSS {first['rss_mb']:.0f} MB")
+    two = ms["step", "now", 2, "full"]
+    print(f"train step full, now, 2 threads: {two:.1f} ms (x{ms['step', 'now', 1, 'full'] / two:.2f}"
+          f" vs 1 thread)")
+    for worker in ("policy-cached", "policy-plain"):
+        now, base = ms[worker, "now", 1, "full"], ms[worker, BASELINE, 1, "full"]
+        print(f"policy call {worker[7:]:6s} (block 1, {Config.preset('tiny').sample_steps} Euler "
+              f"steps, batch 1, 1 thread): now {now:.1f} ms, {BASELINE} {base:.1f} ms "
+              f"(x{base / now:.2f})")
+    print(f"load average {os.getloadavg()[0]:.1f} at the end")
 
 
 # ----------------------------------------------------------------------------- envs
@@ -241,8 +355,16 @@ def pictures(task, out, seed=0, columns=6):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("command", nargs="?", default="model",
-                   choices=("model", "table", "env-speed", "random", "collect", "video"))
-    p.add_argument("--repeats", type=int, default=30)
+                   choices=("model", "table", "env-speed", "random", "collect", "video", "worker"))
+    p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--worker", default="step", choices=("step", "policy-cached", "policy-plain"),
+                   help=argparse.SUPPRESS)
+    p.add_argument("--code", help=argparse.SUPPRESS)
+    p.add_argument("--threads", type=int, default=1, help=argparse.SUPPRESS)
+    p.add_argument("--variant", default="full", help=argparse.SUPPRESS)
+    p.add_argument("--block", type=int, default=1, help=argparse.SUPPRESS)
+    p.add_argument("--warmup", type=int, default=3, help=argparse.SUPPRESS)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--task", default="peg", choices=sorted(envs.TASKS))
     p.add_argument("--seeds", type=int, default=50)
@@ -252,6 +374,8 @@ def main(argv=None):
     a = p.parse_args(argv)
     if a.command == "model":
         model_speed(a)
+    elif a.command == "worker":
+        step_worker(a)
     elif a.command == "table":
         success_table(a.seeds)
     elif a.command == "env-speed":

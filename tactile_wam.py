@@ -312,13 +312,39 @@ class CausalVAE(nn.Module):
         h = h.view(b, w, t // 4, 4, hh, ww).transpose(2, 3).reshape(b, 4 * w, t // 4, hh, ww)
         return self.to_latent(h)
 
-    def decode(self, z: torch.Tensor) -> torch.Tensor:
-        """(B, z, 1 + k, h, w) -> (B, 3, 1 + 4k, H, W), roughly in [-1, 1]."""
+    def _frames(self, z: torch.Tensor) -> torch.Tensor:
+        """(B, z, k, h, w) -> (B, width, 4k, h, w): each latent frame back to its 4 frames."""
         h = self.from_latent(z)
         b, _, n, hh, ww = h.shape
         h = h.view(b, 4, self.width, n, hh, ww).permute(0, 2, 3, 1, 4, 5)
-        h = h.reshape(b, self.width, 4 * n, hh, ww)[:, :, 3:]  # drop the repeated first frame
-        return self.decoder(h)
+        return h.reshape(b, self.width, 4 * n, hh, ww)
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """(B, z, 1 + k, h, w) -> (B, 3, 1 + 4k, H, W), roughly in [-1, 1]."""
+        return self.decoder(self._frames(z)[:, :, 3:])  # drop the repeated first frame
+
+    def decode_with_context(self, z: torch.Tensor) -> tuple:
+        """decode(z) and, for each causal conv of the decoder, its input frames (B, w, T, ..)
+        after two zero frames: the left context that decode_next() continues from."""
+        h, context = self._frames(z)[:, :, 3:], []
+        for layer in self.decoder:
+            if isinstance(layer, CausalConv3d):
+                context.append(F.pad(h, (0, 0, 0, 0, 2, 0)))
+            h = layer(h)
+        return h, context
+
+    def decode_next(self, z: torch.Tensor, context: list) -> torch.Tensor:
+        """The frames (B, 3, 4k, H, W) of latents z (B, z, k, h, w) that follow a decoded past,
+        equal to the last 4k frames of decoding past and z together. context: per causal conv,
+        the two input frames before z's, as sliced from decode_with_context(). Wan's VAE
+        decodes chunk by chunk with such a feature cache."""
+        h, convs = self._frames(z), iter(context)
+        for layer in self.decoder:
+            if isinstance(layer, CausalConv3d):
+                h = nn.Conv3d.forward(layer, torch.cat([next(convs), h], dim=2))
+            else:
+                h = layer(h)
+        return h
 
     def loss(self, x: torch.Tensor) -> torch.Tensor:
         """Reconstruction loss used to pretrain the stand-in: MSE + L1 on [-1, 1] frames."""
@@ -448,9 +474,10 @@ def rope_angles(layout: attn.TokenLayout, head_dim: int, video_hw: tuple, tactil
     return torch.where((g == attn.VIDEO)[:, None], video, pos[:, None] * f_1d).float()
 
 
-def apply_rope(x: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
-    """x: (B, H, N, d) with channel pairs (2i, 2i + 1) rotated by angles (N, d / 2)."""
-    cos, sin = angles.cos().to(x.dtype), angles.sin().to(x.dtype)
+def apply_rope(x: torch.Tensor, rope: torch.Tensor) -> torch.Tensor:
+    """x: (B, H, N, d) with channel pairs (2i, 2i + 1) rotated by the angles whose cos and sin
+    are rope (2, N, d / 2), computed once per layout (TactileWAM.rope)."""
+    cos, sin = rope.to(x.dtype)
     x1, x2 = x[..., 0::2], x[..., 1::2]
     return torch.stack([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1).flatten(-2)
 
@@ -500,13 +527,19 @@ class Attention(nn.Module):
     def split(self, x):
         return x.unflatten(-1, (self.heads, -1)).transpose(1, 2)  # (B, H, N, d)
 
-    def forward(self, x, context=None, angles=None, mask=None, cache=None, backend="sdpa"):
-        """cache: (k, v) of earlier tokens to prepend; returns (output, (k, v) of these tokens)."""
-        src = x if context is None else context
-        q, k = self.split(self.norm_q(self.q(x))), self.split(self.norm_k(self.k(src)))
-        v = self.split(self.v(src))
-        if angles is not None:  # self-attention: q and k are the same tokens
-            q, k = apply_rope(q, angles), apply_rope(k, angles)
+    def keys_values(self, src):
+        """(B, N, D) -> k, v (B, H, N, d): for cross-attention, once per text context."""
+        return self.split(self.norm_k(self.k(src))), self.split(self.v(src))
+
+    def forward(self, x, context_kv=None, rope=None, mask=None, cache=None, backend="sdpa"):
+        """Self-attention with RoPE, or cross-attention on context_kv from keys_values().
+
+        cache: (k, v) of earlier tokens to prepend; returns (output, (k, v) of these tokens).
+        """
+        q = self.split(self.norm_q(self.q(x)))
+        k, v = self.keys_values(x) if context_kv is None else context_kv
+        if rope is not None:  # self-attention: q and k are the same tokens
+            q, k = apply_rope(q, rope), apply_rope(k, rope)
         kv = (k, v)
         if cache is not None:
             k, v = torch.cat([cache[0], k], dim=2), torch.cat([cache[1], v], dim=2)
@@ -533,13 +566,14 @@ class WanBlock(nn.Module):
         self.modulation = nn.Parameter(torch.zeros(1, 6, d))
         self.backend = cfg.attention
 
-    def forward(self, x, e, context, angles, mask, cache=None):
-        """x: (B, N, D); e: (B, N, 6, D) projected per-token time; returns (x, (k, v))."""
+    def forward(self, x, e, text_kv, rope, mask, cache=None):
+        """x: (B, N, D); e: (B, N, 6, D) projected per-token time; text_kv: this layer's
+        cross-attention keys and values of the text; returns (x, (k, v))."""
         shift1, scale1, gate1, shift2, scale2, gate2 = (self.modulation[:, None] + e).unbind(2)
-        y, kv = self.self_attn(modulate(self.norm1(x), shift1, scale1), angles=angles, mask=mask,
+        y, kv = self.self_attn(modulate(self.norm1(x), shift1, scale1), rope=rope, mask=mask,
                                cache=cache, backend=self.backend)
         x = x + gate1 * y
-        x = x + self.cross_attn(self.norm3(x), context=context)[0]
+        x = x + self.cross_attn(self.norm3(x), context_kv=text_kv)[0]
         x = x + gate2 * self.ffn(modulate(self.norm2(x), shift2, scale2))
         return x, kv
 
@@ -612,6 +646,9 @@ class TactileWAM(nn.Module):
         self.layout = layout
         self.register_buffer("allowed", allowed, persistent=False)
         self.register_buffer("angles", angles, persistent=False)
+        # Constant per layout, so built here rather than at every step or layer.
+        self.register_buffer("rope", torch.stack([angles.cos(), angles.sin()]), persistent=False)
+        self.register_buffer("mask", attn.additive_mask(allowed), persistent=False)
         self.initialize_weights()
 
     def initialize_weights(self):
@@ -653,8 +690,8 @@ class TactileWAM(nn.Module):
 
     # ------------------------------------------------------------------ backbone
 
-    def run_blocks(self, x, t, context, angles, mask, caches=None):
-        """x: (B, N, D), t: (B, N) noise levels in [0, 1000).
+    def run_blocks(self, x, t, text_kv, rope, mask, caches=None):
+        """x: (B, N, D), t: (B, N) noise levels in [0, 1000); text_kv from text_keys_values().
 
         Returns the last block's output (B, N, D), the time embedding e0 (B, N, D) and each
         layer's (k, v) of these tokens.
@@ -665,9 +702,10 @@ class TactileWAM(nn.Module):
         for i, block in enumerate(self.blocks):
             cache = None if caches is None else caches[i]
             if self.cfg.grad_checkpoint and self.training:
-                x, kv = checkpoint(block, x, e, context, angles, mask, cache, use_reentrant=False)
+                x, kv = checkpoint(block, x, e, text_kv[i], rope, mask, cache,
+                                   use_reentrant=False)
             else:
-                x, kv = block(x, e, context, angles, mask, cache)
+                x, kv = block(x, e, text_kv[i], rope, mask, cache)
             kvs.append(kv)
         return x, e0, kvs
 
@@ -686,9 +724,9 @@ class TactileWAM(nn.Module):
         for key, (group, clean) in kinds.items():
             if inputs.get(key) is None:
                 continue
-            first = int(layout.where(group, clean).nonzero()[0, 0])  # groups are contiguous
+            first = layout.span(group, clean).start
             if key == "action":
-                tokens = self.embed_action(inputs[key], t[:, layout.group == attn.ACTION])
+                tokens = self.embed_action(inputs[key], t[:, layout.span(attn.ACTION, False)])
             elif key == "state":
                 tokens = self.state_embedding(inputs[key])
             elif group == attn.VIDEO:
@@ -707,26 +745,29 @@ class TactileWAM(nn.Module):
         Video goes through Wan's modulated head. The tactile and action heads read the block
         output directly, as DreamZero's action decoder does; App. B gives both as plain layers.
         """
-        video = layout.where(attn.VIDEO, False).to(x.device)
+        video = layout.span(attn.VIDEO, False)
         grid = self.video_grid[0] * self.video_grid[1]
+        frames = (video.stop - video.start) // grid
         out = {"video": unpatchify(self.head.head(self.head.features(x[:, video], e0[:, video])),
-                                   int(video.sum()) // grid, self.video_grid)}
+                                   frames, self.video_grid)}
         if self.cfg.parts.tactile:
-            touch = (layout.group == attn.FUTURE_TACTILE).to(x.device)
+            touch = layout.span(attn.FUTURE_TACTILE, False)
             grid = self.tactile_grid[0] * self.tactile_grid[1]
-            out["tactile"] = unpatchify(self.tactile_head(x[:, touch]), int(touch.sum()) // grid,
-                                        self.tactile_grid)
-        out["action"] = self.action_head(x[:, (layout.group == attn.ACTION).to(x.device)])
+            out["tactile"] = unpatchify(self.tactile_head(x[:, touch]),
+                                        (touch.stop - touch.start) // grid, self.tactile_grid)
+        out["action"] = self.action_head(x[:, layout.span(attn.ACTION, False)])
         return out
 
-    def denoise(self, layout, inputs, t, context, angles, mask, caches=None) -> dict:
+    def denoise(self, layout, inputs, t, text_kv, rope, mask, caches=None) -> dict:
         """The one denoiser path of training and sampling: tokens -> blocks -> velocities."""
-        x, e0, _ = self.run_blocks(self.embed_tokens(layout, inputs, t), t, context, angles, mask,
+        x, e0, _ = self.run_blocks(self.embed_tokens(layout, inputs, t), t, text_kv, rope, mask,
                                    caches)
         return self.velocities(x, e0, layout)
 
-    def text_context(self, tokens: torch.Tensor) -> torch.Tensor:
-        return self.text_embedding(self.text_encoder(tokens))  # (B, L, D)
+    def text_keys_values(self, tokens: torch.Tensor) -> list:
+        """Instruction tokens -> each layer's cross-attention (k, v): constant while sampling."""
+        context = self.text_embedding(self.text_encoder(tokens))  # (B, L, D)
+        return [block.cross_attn.keys_values(context) for block in self.blocks]
 
     # ------------------------------------------------------------------ inputs
 
@@ -744,13 +785,13 @@ class TactileWAM(nn.Module):
         return proxy.touch_bias(f_obs, cfg.bias_alpha, cfg.bias_theta, cfg.bias_temperature,
                                 cfg.bias_max)
 
-    def attention_mask(self, layout, allowed, bias=None):
-        """Additive float mask for `layout`, with the touch bias when the variant has it."""
-        full_bias = None
-        if bias is not None and self.cfg.parts.touch_bias:
-            full_bias = attn.bias_matrix(layout, bias, self.cfg.latents_per_block,
-                                         self.cfg.bias_keys)
-        return attn.additive_mask(allowed, full_bias)
+    def attention_mask(self, layout, mask, bias=None):
+        """The additive mask (1, 1, N, N) of `layout`, plus the touch bias when the variant has
+        it (B, 1, N, N)."""
+        if bias is None or not self.cfg.parts.touch_bias:
+            return mask
+        full_bias = attn.bias_matrix(layout, bias, self.cfg.latents_per_block, self.cfg.bias_keys)
+        return mask + full_bias[:, None]
 
     # ------------------------------------------------------------------ training
 
@@ -840,9 +881,9 @@ class TactileWAM(nn.Module):
                           tactile=interpolate(zt[:, :, 1:], eps_t, s_lat))
             bias = self.block_bias(tac_unit, batch["tactile_prev"], c)
         t_tok = layout.levels(sigma * cfg.train_levels)  # (B, N)
-        mask = self.attention_mask(layout, self.allowed, bias)
-        v = self.denoise(layout, inputs, t_tok, self.text_context(batch["text_tokens"].to(dev)),
-                         self.angles, mask)
+        mask = self.attention_mask(layout, self.mask, bias)
+        v = self.denoise(layout, inputs, t_tok, self.text_keys_values(batch["text_tokens"].to(dev)),
+                         self.rope, mask)
 
         logs = {}
         l_video = self._weighted(v["video"], velocity_target(zv[:, :, 1:], eps_v), weight,
@@ -885,12 +926,18 @@ class TactileWAM(nn.Module):
         if cfg.proxy_anchor == "predicted":
             decoded = self.vae.decode(torch.cat([zt[:, :, :1], x0_hat], dim=2))
             return proxy.transition_proxy((decoded.transpose(1, 2) + 1) / 2, cfg.blocks)
-        blocks = []
-        for c in range(cfg.blocks):
-            lat = torch.cat([zt[:, :, :1 + c * lpb], x0_hat[:, :, c * lpb:(c + 1) * lpb]], dim=2)
-            frames = (self.vae.decode(lat)[:, :, -(n + 1):].transpose(1, 2) + 1) / 2
-            blocks.append(proxy.phi(frames[:, :-1], frames[:, 1:]))  # (B, n, 6)
-        return torch.stack(blocks, dim=1)
+        # The observed past is decoded once, without gradient; every block's prediction then
+        # continues from its anchor's context in one batched call (rows c * B + b).
+        c_all, b = cfg.blocks, zt.shape[0]
+        with torch.no_grad():
+            observed, context = self.vae.decode_with_context(zt[:, :, :1 + (c_all - 1) * lpb])
+        anchors = [c * n for c in range(c_all)]  # u_c, block c's last observed frame
+        context = [torch.cat([h[:, :, u + 1:u + 3] for u in anchors]) for h in context]
+        x0_blocks = x0_hat.unflatten(2, (c_all, lpb)).movedim(2, 0).flatten(0, 1)  # (C B, z, L..)
+        predicted = self.vae.decode_next(x0_blocks, context).unflatten(0, (c_all, b))
+        anchor = torch.stack([observed[:, :, u] for u in anchors])[:, :, :, None]
+        frames = (torch.cat([anchor, predicted], dim=3).transpose(2, 3) + 1) / 2  # (C, B, n + 1..)
+        return proxy.phi(frames[:, :, :-1], frames[:, :, 1:]).transpose(0, 1)  # (B, C, n, 6)
 
     def _weighted(self, pred, target, weight, valid, name, logs):
         """Timestep-weighted MSE averaged over valid elements, overall and per block.
@@ -960,7 +1007,7 @@ class TactileWAM(nn.Module):
         order = torch.cat([clean.nonzero()[:, 0], noisy.nonzero()[:, 0]])  # clean first
         sub, n_clean = lay.select(order), int(clean.sum())
         past, now = lay.select(order[:n_clean]), lay.select(order[n_clean:])
-        allowed, angles = self.allowed[order][:, order], self.angles[order]
+        base_mask, rope = self.mask[:, :, order][:, :, :, order], self.rope[:, order]
 
         x = {k: v.to(dev) for k, v in (noise or self.draw_sample_noise(b, generator)).items()}
         clean_in = {"clean_video": zv}
@@ -969,14 +1016,14 @@ class TactileWAM(nn.Module):
             zt, tac_unit = self.encode(obs["tactile"], cfg.tactile_size)
             clean_in["clean_tactile"] = zt
             bias[:, :block] = self.block_bias(tac_unit, obs["tactile_prev"], block)
-        mask = self.attention_mask(sub, allowed, bias if parts.tactile else None)
-        context = self.text_context(obs["text_tokens"].to(dev))
+        mask = self.attention_mask(sub, base_mask, bias if parts.tactile else None)
+        text_kv = self.text_keys_values(obs["text_tokens"].to(dev))
         state = obs["state"].to(dev)[:, None]
         zeros = torch.zeros(b, n_clean, device=dev)
         caches = None
         if use_cache:  # clean tokens read only clean tokens, so their k/v never change
             _, _, caches = self.run_blocks(self.embed_tokens(past, clean_in, zeros), zeros,
-                                           context, angles[:n_clean],
+                                           text_kv, rope[:, :n_clean],
                                            mask[:, :, :n_clean, :n_clean])
 
         sigmas = self.schedule.inference_sigmas(steps).tolist()
@@ -985,11 +1032,11 @@ class TactileWAM(nn.Module):
             noisy_in = {"video": x["video"], "tactile": x.get("tactile"), "action": x["action"],
                         "state": state}
             if use_cache:
-                v = self.denoise(now, noisy_in, now.levels(level), context, angles[n_clean:],
+                v = self.denoise(now, noisy_in, now.levels(level), text_kv, rope[:, n_clean:],
                                  mask[:, :, n_clean:], caches)
             else:
-                v = self.denoise(sub, {**clean_in, **noisy_in}, sub.levels(level), context,
-                                 angles, mask)
+                v = self.denoise(sub, {**clean_in, **noisy_in}, sub.levels(level), text_kv, rope,
+                                 mask)
             x = {k: euler_step(x[k], v[k], s, s_next) for k in x}
         return {"video": x["video"], "tactile": x.get("tactile"),
                 "action_normalized": x["action"], "bias": bias[:, block - 1],

@@ -592,6 +592,48 @@ def test_proxy_anchor_of_block_two(anchor, independent):
     assert (a["proxy/block2"] == b["proxy/block2"]) == independent
 
 
+# Losses of one fixed batch and noise, computed by commit d0995ee, before the speed work of
+# issue 9 (slices for index masks, precomputed RoPE and mask, cached text keys, the streamed
+# proxy decode). They matched bit for bit; rel 1e-6 leaves room for another CPU's kernels.
+D0995EE_LOSSES = {
+    "full": dict(loss=49.88941192626953, video=3.3602890968322754, tactile=20.86542510986328,
+                 action=25.66368865966797, proxy=0.00017360533820465207),
+    "rgb": dict(loss=39.4058837890625, video=2.1685447692871094, tactile=0.0,
+                action=37.23733901977539, proxy=0.0),
+}
+
+
+@pytest.mark.parametrize("variant", sorted(D0995EE_LOSSES))
+def test_the_loss_of_a_fixed_batch_is_the_baselines(variant):
+    torch.manual_seed(0)
+    cfg = Config.preset("tiny", variant=variant)
+    model = _perturb(TactileWAM(cfg))
+    loss, logs = model.loss(example_batch(cfg), noise=_fixed_noise(model))
+    got = {"loss": loss.item(), **{k: logs[k] for k in ("video", "tactile", "action", "proxy")}}
+    assert got == pytest.approx(D0995EE_LOSSES[variant], rel=1e-6, abs=1e-12)
+
+
+def test_streamed_proxy_decode_equals_decoding_each_block():
+    cfg = Config.preset("tiny", blocks=3, latents_per_block=2)
+    model = _perturb(TactileWAM(cfg))
+    g = torch.Generator().manual_seed(0)
+    zt = torch.randn(2, cfg.latent_channels, cfg.latent_frames, 4, 8, generator=g)
+    x0_hat = torch.randn(2, cfg.latent_channels, cfg.latent_frames - 1, 4, 8, generator=g,
+                         requires_grad=True)
+    lpb, n = cfg.latents_per_block, cfg.frames_per_block
+    reference = []  # Eq. S9 read directly: block c decoded after the observed latents of < c
+    for c in range(cfg.blocks):
+        lat = torch.cat([zt[:, :, :1 + c * lpb], x0_hat[:, :, c * lpb:(c + 1) * lpb]], dim=2)
+        frames = (model.vae.decode(lat)[:, :, -(n + 1):].transpose(1, 2) + 1) / 2
+        reference.append(proxy.phi(frames[:, :-1], frames[:, 1:]))
+    reference = torch.stack(reference, dim=1)
+    (grad_ref,) = torch.autograd.grad(reference.square().sum(), x0_hat)
+    streamed = model.predicted_proxy(zt, x0_hat)
+    (grad,) = torch.autograd.grad(streamed.square().sum(), x0_hat)
+    torch.testing.assert_close(streamed, reference, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(grad, grad_ref, rtol=1e-4, atol=1e-7)
+
+
 def test_sample_velocity_equals_the_training_forward():
     cfg = Config.preset("tiny")
     model = _perturb(TactileWAM(cfg)).eval()

@@ -228,11 +228,17 @@ def lr_lambda(total: int, warmup_frac: float = 0.05):
     return f
 
 
+def make_optimizer(model: torch.nn.Module, lr: float) -> torch.optim.AdamW:
+    """AdamW with App. B's betas. fused: one kernel over all parameters, where the default loop
+    runs about ten small kernels per tensor (14 % of a tiny CPU step)."""
+    return torch.optim.AdamW(param_groups(model, 1e-5), lr=lr, betas=(0.95, 0.999), eps=1e-8,
+                             fused=True)
+
+
 @torch.no_grad()
 def ema_update(ema: dict, model: torch.nn.Module, decay: float):
-    for name, p in model.named_parameters():
-        if p.requires_grad:
-            ema[name].lerp_(p.detach().float(), 1 - decay)
+    params = [p.detach().float() for p in model.parameters() if p.requires_grad]
+    torch._foreach_lerp_(list(ema.values()), params, 1 - decay)  # ema: named_parameters order
 
 # ----------------------------------------------------------------------------- checkpoints
 
@@ -305,6 +311,8 @@ def parse_args(argv=None):
     p.add_argument("--ckpt-every", type=int, default=500)
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--bf16", action="store_true", help="bf16 autocast (default on CUDA)")
+    p.add_argument("--threads", type=int, default=1, help="CPU threads per process (bench.py "
+                   "model compares 1 and 2; on a shared 2-core machine 1 was faster)")
     p.add_argument("--fsdp", action="store_true", help="FSDP2 fully_shard instead of DDP")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a Config field, e.g. --set latent_channels=16")
@@ -399,6 +407,8 @@ def main(argv=None):
         raise ValueError(f"--batch-size {args.batch_size} must divide by the {world} processes")
     torch.manual_seed(args.seed)
     on_cuda = device.type == "cuda"
+    if not on_cuda:
+        torch.set_num_threads(args.threads)
     if on_cuda:
         torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
     cfg = Config.preset(args.preset, variant=args.variant, grad_checkpoint=on_cuda,
@@ -456,8 +466,7 @@ def main(argv=None):
         train_model = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if on_cuda else None)
     torch.manual_seed(args.seed)
-    opt = torch.optim.AdamW(param_groups(model, 1e-5), lr=args.lr, betas=(0.95, 0.999),
-                            eps=1e-8)
+    opt = make_optimizer(model, args.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(args.steps))
     ema = {n: p.detach().float().clone() for n, p in model.named_parameters() if p.requires_grad}
     trainable = [p for p in model.parameters() if p.requires_grad]
