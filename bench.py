@@ -1,7 +1,7 @@
 """Speeds, tables and pictures on this machine: prints medians and ratios, asserts nothing.
 
-    python bench.py                            # = model: train step (fp32, bf16), policy calls
-    python bench.py model --repeats 50
+    python bench.py                            # = model: train step and policy calls, each
+    python bench.py model --rounds 5           #   against d0995ee (and d08e8ba) side by side
     python bench.py table  [--seeds 50]        # expert / tactile-blind success per task
     python bench.py env-speed [--steps 300]    # control steps/s, tiny and 320x160
     python bench.py random [--episodes 1000]   # random actions: NaN, warnings, forces

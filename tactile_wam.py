@@ -566,9 +566,11 @@ class WanBlock(nn.Module):
         self.modulation = nn.Parameter(torch.zeros(1, 6, d))
         self.backend = cfg.attention
 
-    def forward(self, x, e, text_kv, rope, mask, cache=None):
-        """x: (B, N, D); e: (B, N, 6, D) projected per-token time; text_kv: this layer's
-        cross-attention keys and values of the text; returns (x, (k, v))."""
+    def forward(self, x, e, text, rope, mask, cache=None):
+        """x: (B, N, D); e: (B, N, 6, D) projected per-token time; text: the text context
+        (B, L, D), or this layer's cross-attention (k, v) of it; returns (x, (k, v))."""
+        # Inside forward, so FSDP has gathered this block's weights.
+        text_kv = self.cross_attn.keys_values(text) if torch.is_tensor(text) else text
         shift1, scale1, gate1, shift2, scale2, gate2 = (self.modulation[:, None] + e).unbind(2)
         y, kv = self.self_attn(modulate(self.norm1(x), shift1, scale1), rope=rope, mask=mask,
                                cache=cache, backend=self.backend)
@@ -690,8 +692,9 @@ class TactileWAM(nn.Module):
 
     # ------------------------------------------------------------------ backbone
 
-    def run_blocks(self, x, t, text_kv, rope, mask, caches=None):
-        """x: (B, N, D), t: (B, N) noise levels in [0, 1000); text_kv from text_keys_values().
+    def run_blocks(self, x, t, text, rope, mask, caches=None):
+        """x: (B, N, D), t: (B, N) noise levels in [0, 1000); text: the context (B, L, D) from
+        text_context(), or its per-layer keys and values from text_keys_values().
 
         Returns the last block's output (B, N, D), the time embedding e0 (B, N, D) and each
         layer's (k, v) of these tokens.
@@ -701,11 +704,11 @@ class TactileWAM(nn.Module):
         kvs = []
         for i, block in enumerate(self.blocks):
             cache = None if caches is None else caches[i]
+            text_i = text[i] if isinstance(text, list) else text
             if self.cfg.grad_checkpoint and self.training:
-                x, kv = checkpoint(block, x, e, text_kv[i], rope, mask, cache,
-                                   use_reentrant=False)
+                x, kv = checkpoint(block, x, e, text_i, rope, mask, cache, use_reentrant=False)
             else:
-                x, kv = block(x, e, text_kv[i], rope, mask, cache)
+                x, kv = block(x, e, text_i, rope, mask, cache)
             kvs.append(kv)
         return x, e0, kvs
 
@@ -758,15 +761,18 @@ class TactileWAM(nn.Module):
         out["action"] = self.action_head(x[:, layout.span(attn.ACTION, False)])
         return out
 
-    def denoise(self, layout, inputs, t, text_kv, rope, mask, caches=None) -> dict:
+    def denoise(self, layout, inputs, t, text, rope, mask, caches=None) -> dict:
         """The one denoiser path of training and sampling: tokens -> blocks -> velocities."""
-        x, e0, _ = self.run_blocks(self.embed_tokens(layout, inputs, t), t, text_kv, rope, mask,
+        x, e0, _ = self.run_blocks(self.embed_tokens(layout, inputs, t), t, text, rope, mask,
                                    caches)
         return self.velocities(x, e0, layout)
 
+    def text_context(self, tokens: torch.Tensor) -> torch.Tensor:
+        return self.text_embedding(self.text_encoder(tokens))  # (B, L, D)
+
     def text_keys_values(self, tokens: torch.Tensor) -> list:
-        """Instruction tokens -> each layer's cross-attention (k, v): constant while sampling."""
-        context = self.text_embedding(self.text_encoder(tokens))  # (B, L, D)
+        """Each layer's cross-attention (k, v) of the text, computed once for all Euler steps."""
+        context = self.text_context(tokens)
         return [block.cross_attn.keys_values(context) for block in self.blocks]
 
     # ------------------------------------------------------------------ inputs
@@ -882,7 +888,7 @@ class TactileWAM(nn.Module):
             bias = self.block_bias(tac_unit, batch["tactile_prev"], c)
         t_tok = layout.levels(sigma * cfg.train_levels)  # (B, N)
         mask = self.attention_mask(layout, self.mask, bias)
-        v = self.denoise(layout, inputs, t_tok, self.text_keys_values(batch["text_tokens"].to(dev)),
+        v = self.denoise(layout, inputs, t_tok, self.text_context(batch["text_tokens"].to(dev)),
                          self.rope, mask)
 
         logs = {}

@@ -228,11 +228,12 @@ def lr_lambda(total: int, warmup_frac: float = 0.05):
     return f
 
 
-def make_optimizer(model: torch.nn.Module, lr: float) -> torch.optim.AdamW:
+def make_optimizer(model: torch.nn.Module, lr: float, fused: bool = True) -> torch.optim.AdamW:
     """AdamW with App. B's betas. fused: one kernel over all parameters, where the default loop
-    runs about ten small kernels per tensor (14 % of a tiny CPU step)."""
+    runs about ten small kernels per tensor (14 % of a tiny CPU step); FSDP's sharded
+    parameters on the CPU need fused=False."""
     return torch.optim.AdamW(param_groups(model, 1e-5), lr=lr, betas=(0.95, 0.999), eps=1e-8,
-                             fused=True)
+                             fused=fused)
 
 
 @torch.no_grad()
@@ -466,7 +467,7 @@ def main(argv=None):
         train_model = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if on_cuda else None)
     torch.manual_seed(args.seed)
-    opt = make_optimizer(model, args.lr)
+    opt = make_optimizer(model, args.lr, fused=not fsdp)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(args.steps))
     ema = {n: p.detach().float().clone() for n, p in model.named_parameters() if p.requires_grad}
     trainable = [p for p in model.parameters() if p.requires_grad]
