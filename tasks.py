@@ -192,12 +192,13 @@ class PickTask(Task):
     lift_speed_m = 0.005  # and is at most this much
     near_m = 0.005  # gap between each pad and the box before the squeeze
     squeeze_steps = 4
+    armature_kgm2 = OBJ_ARMATURE
 
     def objects_xml(self):
         # priority: the object's friction rules its contacts, so it carries the gel's softness
         geom = box_xml("obj", (0, 0, 0), self.obj_half, self.obj_rgba, mass="0.1",
                        friction=f"{self.mu} 0.01 0.001", **OBJ_CONTACT)
-        joint = f'<joint name="obj" type="free" armature="{OBJ_ARMATURE}"/>'
+        joint = f'<joint name="obj" type="free" armature="{self.armature_kgm2}"/>'
         return f'<body name="obj">{joint}{geom}</body>'
 
     def place(self, env, s):
@@ -312,6 +313,7 @@ class LiftTask(PickTask):
     margin = 1.3  # the grip over the force that the measured load needs (soft friction creeps
     # near its limit)
     feel_m = 0.0005  # the TCP rises this much per step while the grip is tuned
+    armature_kgm2 = 4 * OBJ_ARMATURE  # the lightest boxes blew up under random pushes at 1x
     hidden_keys = ("mass",)
 
     def sample(self, rng):
