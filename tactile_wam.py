@@ -149,7 +149,7 @@ PRESETS = {
     "tiny": dict(dim=128, depth=4, heads=4, ffn_dim=512, freq_dim=64, text_dim=32, text_len=32,
                  action_hidden=128, latent_channels=8, spatial_factor=8, vae_width=16,
                  image_size=(32, 64), tactile_size=(32, 64), blocks=2, latents_per_block=1,
-                 actions_per_block=4, shift=1.0, sample_steps=8, execute=4),
+                 actions_per_block=4, shift=1.0, sample_steps=8, execute=2),
 }
 
 # ----------------------------------------------------------------------------- batch contract
