@@ -194,7 +194,8 @@ def model_speed(args):
                   f"-> {rate / 1e9:.0f} GFLOP/s = {100 * rate / fp32:.0f} % of fp32 peak, "
                   f"{100 * rate / bf16:.0f} % of bf16; peak RSS {first['rss_mb']:.0f} MB")
     two = ms["step", "now", 2, "full"]
-    print(f"train step full, now, 2 threads: {two:.1f} ms (x{ms['step', 'now', 1, 'full'] / two:.2f}"
+    one = ms["step", "now", 1, "full"]
+    print(f"train step full, now, 2 threads: {two:.1f} ms (x{one / two:.2f}"
           f" vs 1 thread)")
     for worker in ("policy-cached", "policy-plain"):
         now, base = ms[worker, "now", 1, "full"], ms[worker, BASELINE, 1, "full"]

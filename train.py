@@ -491,7 +491,8 @@ def main(argv=None):
             return
         ckpt = {"model": model_sd, "ema": ema_sd, "optimizer": opt_sd,
                 "scheduler": sched.state_dict(), "step": step, "config": cfg.to_dict(),
-                "normalization": stats, "generators": {k: g.get_state() for k, g in streams.items()}, "history": history,
+                "normalization": stats, "history": history,
+                "generators": {k: g.get_state() for k, g in streams.items()},
                 "tasks": tasks, "train_seeds": [int(e["seed"]) for e in episodes],
                 "args": vars(args), "final": final}
         save_atomic(ckpt, ckpt_path)
