@@ -52,6 +52,11 @@ def newest_checkpoint(task: str) -> str | None:
     return max(found)[1] if found else None
 
 
+def unit(img: np.ndarray) -> torch.Tensor:
+    """(..., H, W, 3) uint8 -> (..., 3, H, W) float64 in [0, 1], as Phi takes frames."""
+    return torch.from_numpy(np.ascontiguousarray(np.moveaxis(img, -1, -3))).double() / 255
+
+
 def chw(img: np.ndarray) -> torch.Tensor:
     """(H, W, 3) uint8 -> (1, 1, 3, H, W)."""
     return torch.from_numpy(np.ascontiguousarray(np.moveaxis(img, -1, 0)))[None, None]
@@ -142,9 +147,9 @@ class WAMPolicy:
             img = ((dec.clamp(-1, 1) + 1) * 127.5).round().byte().permute(1, 2, 3, 0).numpy()
             frames.append(np.repeat(img, self.stride, axis=0))
         if out["tactile"] is not None:  # Phi-hat of each predicted step against the one before
-            unit = torch.from_numpy(frames[1]).permute(0, 3, 1, 2).double() / 255
-            first = torch.from_numpy(self.obs[-1]["tactile"]).permute(2, 0, 1).double() / 255
-            self.phi_pred = phi(torch.cat([first[None], unit[:-1]]), unit).numpy()
+            touch = unit(frames[1])  # (steps, 3, H, W)
+            first = unit(self.obs[-1]["tactile"])[None]
+            self.phi_pred = phi(torch.cat([first, touch[:-1]]), touch).numpy()
         return frames
 
 
@@ -181,9 +186,6 @@ def check_trained_on(ckpt: dict, path: str, task: str):
 def contact_record(t: int, info: dict, prev_obs: dict, obs: dict, phi_pred=None,
                    bias=None) -> dict:
     """One control step for plots.contact_timeline; phi_obs is Phi of the last two frames."""
-    def unit(img):
-        return torch.from_numpy(np.moveaxis(img, -1, 0)).double() / 255.0  # (3, H, W)
-
     return {"t": t, "normal_force": info["normal_force"], "slip": info["slip"],
             "phi_obs": phi(unit(prev_obs["tactile"]), unit(obs["tactile"])).numpy(),
             "phi_pred": phi_pred, "bias": bias}

@@ -1100,10 +1100,7 @@ def load_checkpoint(path: str, cfg: Config | None = None) -> dict:
 
 def model_from_checkpoint(ckpt: dict, weights: str = "ema") -> TactileWAM:
     """Rebuild the model of a checkpoint; weights 'ema' or 'raw'."""
-    cfg_dict = dict(ckpt["config"])
-    for key in ("image_size", "tactile_size"):
-        cfg_dict[key] = tuple(cfg_dict[key])
-    model = TactileWAM(Config(**cfg_dict))
+    model = TactileWAM(Config(**ckpt["config"]))  # Config turns the saved sizes into tuples
     model.load_state_dict(ckpt["model"])
     if weights == "ema":
         model.load_state_dict(ckpt["ema"], strict=False)

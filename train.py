@@ -435,12 +435,12 @@ def main(argv=None):
     model = TactileWAM(cfg).to(device)
     import envs
 
-    tag = hashlib.sha1(json.dumps([tasks, envs.VERSION, args.episodes, args.seed, args.vae_steps,
-                                   cfg.latent_channels, cfg.spatial_factor, cfg.vae_width,
-                                   list(size)]).encode()).hexdigest()[:10]
-    vae_path = os.path.join(DATA_DIR, f"vae-{args.preset}-{tag}.pt")
-    if args.vae:
-        vae_path = args.vae
+    vae_path = args.vae
+    if vae_path is None:
+        tag = hashlib.sha1(json.dumps([tasks, envs.VERSION, args.episodes, args.seed,
+                                       args.vae_steps, cfg.latent_channels, cfg.spatial_factor,
+                                       cfg.vae_width, list(size)]).encode()).hexdigest()[:10]
+        vae_path = os.path.join(DATA_DIR, f"vae-{args.preset}-{tag}.pt")
     if rank == 0:
         pretrain_vae(model, episodes, args.vae_steps, vae_path, args.seed)
     if world > 1:
