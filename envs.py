@@ -55,7 +55,7 @@ STATE_DIM = 8
 MAX_STEP_M = 0.01  # xyz displacement of the target per control step at |a| = 1
 MAX_TURN_RAD = 0.1  # pitch / yaw rotation of the target per control step at |a| = 1
 LEASH_M, LEASH_RAD = 0.02, 0.2  # targets stay this close to the joints, so forces stay bounded
-VERSION = 3  # of the tasks and sensors; cached demos are keyed by it, so bump it on a change
+VERSION = 4  # of the tasks and sensors; cached demos are keyed by it, so bump it on a change
 TIMESTEP_S = 0.004
 NOSLIP_ITERATIONS = 30  # suppress the creep of soft friction, which moves a held box by its load
 CONTROL_HZ = 10
@@ -339,7 +339,7 @@ class TactileEnv(gymnasium.Env):
         order = np.zeros((TAXELS, TAXELS), dtype=int)
         order[row, col] = np.arange(len(vert))
         return {"geom": m.geom(f"pad_{side}").id, "sensor": f"tactile_{side}",
-                "body": m.body(f"finger_{side}").id, "order": order}
+                "body": m.body(f"finger_{side}").id, "order": order, "taxels": local[order]}
 
     # -- reset / step -------------------------------------------------------------------------
     def reset(self, seed=None, options=None):
@@ -471,9 +471,13 @@ class TactileEnv(gymnasium.Env):
         return d.xpos[body] + d.xmat[body].reshape(3, 3) @ p
 
     def depth_maps(self):
-        """(2, TAXELS, TAXELS) penetration depth in metres, [left, right]."""
-        n = TAXELS * TAXELS
-        return np.stack([self.data.sensor(p["sensor"]).data[:n][p["order"]] for p in self._pads])
+        """(2, TAXELS, TAXELS) penetration depth in metres, [left, right], with the task's
+        surface texture."""
+        n, d = TAXELS * TAXELS, self.data
+        depth = np.stack([d.sensor(p["sensor"]).data[:n][p["order"]] for p in self._pads])
+        taxels = np.stack([d.xpos[p["body"]] + p["taxels"] @ d.xmat[p["body"]].reshape(3, 3).T
+                           for p in self._pads])
+        return self.task.texture(self, depth, taxels)
 
     # -- observations -------------------------------------------------------------------------
     def _obs(self):

@@ -76,6 +76,11 @@ class Task:
     def objects_xml(self):
         raise NotImplementedError
 
+    def texture(self, env, depth, taxels):
+        """The gel's depth map (2, T, T) m with any surface texture the contact solver does not
+        resolve; taxels (2, T, T, 3) are the taxels' world positions. Plain by default."""
+        return depth
+
     def sample(self, rng):
         """Draw the episode's hidden and visible parameters (a dict)."""
         raise NotImplementedError
@@ -351,24 +356,48 @@ class LiftTask(PickTask):
 
 
 class SortTask(PickTask):
-    """Look-alike boxes of three weights, one bin each (light: red at -x; medium: green at +y;
-    heavy: blue at +x). Grasp firmly, lift, feel the weight in the markers' shear, place."""
+    """Look-alike boxes whose held faces are plain or carry a fine rib texture that runs one of
+    three ways, one bin each (plain: yellow at -y; vertical: red at -x; horizontal: green at
+    +y; diagonal: blue at +x). Ribs this fine (RIB_M tall) change neither how the box sits in
+    the grasp nor a camera pixel, and are below what the contact solver resolves, so the
+    sensor model adds them to the gel's depth map where the pad touches a face (`texture`):
+    every class has the same mechanics and look, and only the imprint shows the stripes.
+    Grasp, lift, read the stripes' direction, place."""
     name = "sort"
-    instruction = ("put the object in the red bin if it is light, the green bin if it is medium, "
-                   "the blue bin if it is heavy")
+    instruction = ("put the object in the yellow bin if it is plain, the red bin if its ribs run "
+                   "up, the green bin if they run across, the blue bin if they run diagonally")
     max_steps = 60
-    grip_n = 4.0  # firm enough for the heaviest box
-    place_z_m = 0.037  # set down on the bin's floor: a dropped box bounces by its weight
-    bin_m = 0.11
-    jitter_kg = 0.01  # each class's mass varies by up to this much
-    classes = {"light": (0.04, (-bin_m, 0), "0.8 0.2 0.2 1"),
-               "medium": (0.14, (0, bin_m), "0.2 0.7 0.2 1"),
-               "heavy": (0.24, (bin_m, 0), "0.2 0.3 0.8 1")}  # (mass kg, bin centre, colour)
+    grip_n = 4.0
+    place_z_m = 0.037  # set down on the bin's floor
+    bin_m = 0.12  # the open fingers clear the bins' walls wherever the box lies
+    rib_m = 0.0005  # a quarter of DEPTH_REF_M: plain in the image
+    rib_pitch_m = 0.006
+    classes = {"plain": ((0, -bin_m), "0.8 0.7 0.2 1"),
+               "vertical": ((-bin_m, 0), "0.8 0.2 0.2 1"),
+               "horizontal": ((0, bin_m), "0.2 0.7 0.2 1"),
+               "diagonal": ((bin_m, 0), "0.2 0.3 0.8 1")}  # (bin centre, bin colour)
     hidden_keys = ("kind",)
 
     def objects_xml(self):
-        bins = "".join(self._bin_xml(n, xy, rgba) for n, (_, xy, rgba) in self.classes.items())
+        bins = "".join(self._bin_xml(n, xy, rgba) for n, (xy, rgba) in self.classes.items())
         return super().objects_xml() + bins
+
+    def texture(self, env, depth, taxels):
+        """depth (2, T, T) m and taxel positions (2, T, T, 3) world: the ribs' extra depth
+        where a pad touches the box, a square wave along the face in the box's own frame (so
+        the stripes move with the box in the grasp)."""
+        d = env.data
+        local = (taxels - d.body("obj").xpos) @ d.body("obj").xmat.reshape(3, 3)  # box frame
+        kind = list(self.classes)[env.state["kind"]]
+        x, z = local[..., 0], local[..., 2]
+        if kind == "plain":
+            return depth
+        along = {"vertical": x, "horizontal": z, "diagonal": (x + z) / np.sqrt(2)}[kind]
+        ribs = np.cos(2 * np.pi * along / self.rib_pitch_m) > 0
+        hx, hy, hz = self.obj_half
+        on_face = ((np.abs(np.abs(local[..., 1]) - hy) < 0.004) & (np.abs(x) < hx)
+                   & (np.abs(z) < hz) & (depth > 0))  # pressed into a held face
+        return depth + self.rib_m * (ribs & on_face)
 
     @staticmethod
     def _bin_xml(name, xy, rgba, half=0.04, wall=0.004, height=0.015):
@@ -379,27 +408,34 @@ class SortTask(PickTask):
         return f'<body name="bin_{name}" pos="{xy[0]} {xy[1]} 0">{"".join(geoms)}</body>'
 
     def sample(self, rng):
-        kind = int(rng.integers(len(self.classes)))
-        mass = list(self.classes.values())[kind][0] + rng.uniform(-1, 1) * self.jitter_kg
         return {"obj": rng.uniform(-0.01, 0.01, 2), "start": rng.uniform(-0.02, 0.02, 2),
-                "kind": kind, "mass": mass}
+                "kind": int(rng.integers(len(self.classes)))}
 
-    def place(self, env, s):
-        self.set_mass(env, s["mass"])
-        super().place(env, s)
-
-    def weigh(self, env):
-        """The class whose weight is nearest the load the markers show (after the lift)."""
-        mass = 2 * np.abs(env.shear_force[:, 1]).mean() / GRAVITY_MPS2
-        return min(self.classes, key=lambda k: abs(self.classes[k][0] - mass))
+    @staticmethod
+    def feel_ribs(env):
+        """The ribs' direction from the left pad's imprint: the rib edges are depth steps
+        inside the imprint; stripes that run up (rows alike) step across columns only, those
+        across step across rows only, diagonal ones both ways."""
+        d, step = env.depth_maps()[0], SortTask.rib_m / 2
+        inside = d > 0
+        for _ in range(3):  # away from the imprint's rim, where the gel's depth falls steeply
+            inside[1:-1, 1:-1] &= (inside[:-2, 1:-1] & inside[2:, 1:-1] & inside[1:-1, :-2]
+                                   & inside[1:-1, 2:])
+            inside[[0, -1]] = inside[:, [0, -1]] = False
+        cols = (np.abs(np.diff(d, axis=1)) > step) & inside[:, 1:] & inside[:, :-1]
+        rows = (np.abs(np.diff(d, axis=0)) > step) & inside[1:] & inside[:-1]
+        if cols.sum() + rows.sum() < 10:  # a rib edge is a line of steps, about 20 long
+            return "plain"
+        share = rows.sum() / (cols.sum() + rows.sum())  # 0: vertical, 1: horizontal
+        return "vertical" if share < 0.25 else "horizontal" if share > 0.75 else "diagonal"
 
     def finish(self, env, grip, blind):
-        kind = "medium" if blind else self.weigh(env)  # read once lifted: the load on the gel
-        yield from self.carry(env, np.array(self.classes[kind][1], dtype=float), grip)
+        kind = "horizontal" if blind else self.feel_ribs(env)  # read once grasped: the imprint
+        yield from self.carry(env, np.array(self.classes[kind][0], dtype=float), grip)
 
     def success(self, env):
         obj = env.data.body("obj").xpos
-        goal = np.array(list(self.classes.values())[env.state["kind"]][1])
+        goal = np.array(list(self.classes.values())[env.state["kind"]][0])
         return bool(np.all(np.abs(obj[:2] - goal) < 0.035) and obj[2] < 0.04
                     and env.normal_force.max() < CONTACT_N)
 

@@ -897,6 +897,25 @@ def test_small_certificate():
     assert r2["touch"] > 0.7 and r2["camera"] < 0.45 and r2["state"] < 0.45, r2
 
 
+def test_sort_texture_shows_in_touch_alone():
+    """The same episode with each rib class: cameras and state are bit-identical (the texture
+    changes no mechanics and no pixel), the imprints differ, and the expert reads the class."""
+    env = envs.make("sort")
+    seen = []
+    for kind, name in enumerate(env.task.classes):
+        obs, _ = env.reset(seed=3)
+        env.state["kind"] = kind  # the same placement, another texture
+        policy = envs.expert_policy(env, blind=True)
+        for _ in range(30):  # grasped and lifted
+            obs, *_ = env.step(policy(obs))
+        assert env.task.feel_ribs(env) == name
+        seen.append(obs)
+    for obs in seen[1:]:
+        assert np.array_equal(obs["rgb"], seen[0]["rgb"])
+        assert np.array_equal(obs["state"], seen[0]["state"])
+        assert not np.array_equal(obs["tactile"], seen[0]["tactile"])
+
+
 def test_ridge_probe_recovers_a_linear_target_and_not_noise():
     import bench
 
@@ -1387,3 +1406,38 @@ def test_eval_of_the_expert_writes_a_contact_timeline(workdir):
 
     assert evaluate.main(["--task", "peg", "--policy", "expert", "--trials", "1"]) == 0
     _png(workdir / "runs" / "rollout-peg-expert-contact.png")
+
+
+def test_paired_bootstrap_is_paired_and_exact_on_its_point_estimate():
+    import reproduce
+
+    rng = np.random.default_rng(0)
+    a = {s: rng.random(50) < 0.6 for s in (1, 2, 3)}
+    assert reproduce.paired_bootstrap(a, a) == {"diff": 0.0, "lo": 0.0, "hi": 0.0, "seeds": 3,
+                                                "trials": 50}  # paired: no spread at all
+    b = {s: v & (rng.random(50) < 0.5) for s, v in a.items()}  # b succeeds only where a does
+    res = reproduce.paired_bootstrap(a, b, reps=2000)
+    diff = np.mean([a[s].mean() - b[s].mean() for s in a])
+    assert res["diff"] == pytest.approx(diff) and 0 < res["lo"] <= diff <= res["hi"]
+    assert reproduce.paired_bootstrap(a, {7: b[1]}) is None  # no common training seed
+
+
+def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
+    """The sweep's CI mode: one task, rgb and full, a few steps; a rerun skips finished runs."""
+    import reproduce
+
+    args = ["--small", "--results", "res", "--report-to", "RESULTS.md"]
+    assert reproduce.main(args) == 0
+    records = {r["variant"]: r for r in reproduce.load_records("res")}
+    assert sorted(records) == ["full", "rgb"]
+    for r in records.values():
+        assert len(r["eval"]) == 2 and len(r["validation"]) == 1 and r["steps"] == 3
+        assert set(r["reliance"]) == {"touch", "camera", "noise", "samples"}
+    assert records["rgb"]["reliance"]["touch"] == 0.0  # rgb has no touch to swap
+    assert records["full"]["reliance"]["noise"] > 0
+    text = (workdir / "RESULTS.md").read_text()
+    assert "| full - rgb | peg |" in text and "| **suite** |" in text
+    _png(workdir / "media" / "results.png")
+    stamp = os.path.getmtime("res/peg-full-s42.json")
+    assert reproduce.main(args) == 0
+    assert os.path.getmtime("res/peg-full-s42.json") == stamp
