@@ -518,7 +518,8 @@ def main(argv=None):
     p.add_argument("--warmup", type=int, default=3, help=argparse.SUPPRESS)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--task", default="peg", choices=sorted(envs.TASKS))
-    p.add_argument("--tasks", default=None, help="certificate: comma-separated (default: all)")
+    p.add_argument("--tasks", default=None,
+                   help="certificate, random: comma-separated (default: all)")
     p.add_argument("--seeds", type=int, default=50)
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--episodes", type=int, default=None)
@@ -533,7 +534,7 @@ def main(argv=None):
     elif a.command == "env-speed":
         speed(a.steps)
     elif a.command == "random":
-        random_episodes(a.episodes or 1000)
+        random_episodes(a.episodes or 1000, a.tasks.split(",") if a.tasks else None)
     elif a.command == "certificate":
         tasks = a.tasks.split(",") if a.tasks else list(envs.TASKS)
         certificate(tasks, a.episodes or CERT_EPISODES, a.seeds)

@@ -592,7 +592,7 @@ def expert_policy(env, blind=False):
 NOISE_STD = 0.1  # executed-action noise on the used motion dims (labels stay clean)
 
 
-def collect(task, episodes, seed, out_dir, noise_std=NOISE_STD, **options):
+def collect(task, episodes, seed, out_dir, noise_std=NOISE_STD, workers=1, **options):
     """Record expert demonstrations, one .npz per episode; returns the paths of all of them.
 
     The executed action is the expert's plus Gaussian noise (not on grip), while the stored
@@ -604,21 +604,41 @@ def collect(task, episodes, seed, out_dir, noise_std=NOISE_STD, **options):
     control_hz int. Episode i uses reset seed and noise drawn from (seed, i): reproducible.
     Each file is written to a temporary name and renamed, so a killed collection leaves only
     whole episodes; run again, it skips them and gives the files of an uninterrupted run.
+    `workers` > 1 records episodes in that many processes; as each episode depends on (seed,
+    i) alone, the files hold the same arrays as a serial collection's (tested).
     """
     from tqdm import tqdm
 
     os.makedirs(out_dir, exist_ok=True)
     for stale in glob.glob(os.path.join(out_dir, f"{task}_*.npz.tmp*")):  # a killed write
         os.remove(stale)
+    paths = [os.path.join(out_dir, f"{task}_{i:05d}.npz") for i in range(episodes)]
+    todo = [i for i, p in enumerate(paths) if not os.path.exists(p)]
+    job = functools.partial(_collect_episodes, task, seed, out_dir, noise_std, options)
+    chunks = [todo[k : k + 10] for k in range(0, len(todo), 10)]  # an env per chunk
+    bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"collect {task}")
+    if workers > 1 and len(chunks) > 1:
+        import multiprocessing
+
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+            for done in pool.imap_unordered(job, chunks):
+                bar.update(len(done))
+    else:
+        for chunk in chunks:
+            bar.update(len(job(chunk)))
+    bar.close()
+    return paths
+
+
+def _collect_episodes(task, seed, out_dir, noise_std, options, indices):
+    """Record episodes `indices` of a collection (see collect); returns their paths."""
     env = make(task, **options)
-    paths = []
     noise_mask = env.action_mask.copy()
     noise_mask[6:] = False
-    for i in tqdm(range(episodes), desc=f"collect {task}"):
+    paths = []
+    for i in indices:
         path = os.path.join(out_dir, f"{task}_{i:05d}.npz")
         paths.append(path)
-        if os.path.exists(path):
-            continue
         ep_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
         noise_rng = np.random.default_rng([seed, i, 1])
         obs, info = env.reset(seed=ep_seed)

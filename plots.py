@@ -125,3 +125,23 @@ def results_bars(rows: list, path: str, title: str = "") -> Figure:
         ax.legend(handles=[Patch(color=colours[g], label=str(g)) for g in groups])
     fig.savefig(path)
     return fig
+
+
+def misalignment_scatter(pixel, phi, force, tasks, path: str) -> Figure:
+    """Pixel change and ||Phi|| against the change of the pads' summed normal force, one dot
+    per frame pair, coloured by task."""
+    fig = Figure(figsize=(10, 4.4), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 2)
+    names = list(dict.fromkeys(tasks))
+    for ax, y, label in zip(axes, (pixel, phi), ("RGB pixel change (mean |dI|)", "||Phi||")):
+        for i, name in enumerate(names):
+            keep = np.array([t == name for t in tasks])
+            ax.scatter(force[keep], y[keep], s=4, alpha=0.4, color=f"C{i}", label=name)
+        ax.set_xscale("symlog", linthresh=1e-2)
+        ax.set_xlabel("normal-force change |dN|, both pads (N)")
+        ax.set_ylabel(label)
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(markerscale=3, fontsize=8)
+    fig.savefig(path)
+    return fig

@@ -7,7 +7,7 @@
 
 Each run trains one (task, variant, training seed) with the default tiny recipe, then
 evaluates it on 100 evaluation seeds and 50 validation seeds and measures its touch reliance.
-A run's record lands in results/<task>-<variant>-s<seed>.json the moment it is done (commit
+A run's record lands in results/runs/<task>-<variant>-s<seed>.json the moment it is done (commit
 them as they arrive); a rerun skips finished records and resumes half-trained checkpoints,
 so the sweep spans sessions. Training seed s collects its own demos and VAE, shared by every
 variant of that seed, so variants compare paired: same data, same evaluation seeds.
@@ -34,20 +34,21 @@ PAIRS = (("full", "rgb"), ("videoclean", "naive"), ("naive", "rgb"), ("full", "v
          ("force_only", "bias_only"))  # the paired differences the report gives
 
 
-TIERS = (("rgb", "full"), ("naive", "videoclean"), ("force_only", "bias_only"),
-         ("no_videoclean",))  # the headline pair first, then the ladder, then the components
+TIERS = (("rgb", "full", "naive", "videoclean"), ("force_only", "bias_only"),
+         ("no_videoclean",))  # the headline pair and the ladder, then the components
+KIND_FIRST = ("peg", "sort", "lift", "search")  # insertion, property, force, search; then the rest
 
 
 def plan(tasks, variants, seeds):
     """Runs in priority order: a training seed at a time, and within it a tier of variants
-    over every task before the next tier, so a sweep cut short still holds paired comparisons
-    of the headline pair on every task."""
+    task by task (one task of each kind first), so a sweep cut short holds whole ladders."""
+    tasks = sorted(tasks, key=lambda t: KIND_FIRST.index(t) if t in KIND_FIRST else 99)
     return [(t, v, s) for s in seeds for tier in TIERS for t in tasks for v in tier
             if v in variants]
 
 
 def record_path(task, variant, seed, root=RESULTS_DIR):
-    return os.path.join(root, f"{task}-{variant}-s{seed}.json")
+    return os.path.join(root, "runs", f"{task}-{variant}-s{seed}.json")
 
 
 def run(cmd, log):
@@ -93,7 +94,7 @@ def one_run(task, variant, seed, opts):
               "eval_seeds": "eval.EVAL_SEED_BASE + i", "eval": evals["eval"],
               "validation": evals["validation"], "reliance": reliance,
               "execute": "the preset's (tiny: 2)", "weights": "raw", "ckpt": ckpt}
-    os.makedirs(opts.results, exist_ok=True)
+    os.makedirs(os.path.dirname(out), exist_ok=True)
     tmp = out + ".tmp"
     with open(tmp, "w") as f:
         json.dump(record, f, indent=1)
@@ -124,7 +125,33 @@ def sweep(opts):
     with ThreadPoolExecutor(opts.workers) as pool:
         for _ in pool.map(work, todo):
             pass
+    diagnostics(tasks, opts)
     report(opts.results, opts.report_to)
+
+
+def diagnostics(tasks, opts):
+    """Table 3's agreement for every (task, seed) whose ladder runs (rgb, naive, videoclean and
+    full, of those swept) have finished, and the misalignment once; each is skipped when its
+    JSON exists."""
+    suffix = "-small" if opts.small else ""
+    for task in tasks:
+        for seed in opts.seeds:
+            out = os.path.join(opts.results, f"agreement-{task}-s{seed}.json")
+            ladder = [v for v in TIERS[0] if v in opts.variants.split(",")]
+            done = [os.path.exists(record_path(task, v, seed, opts.results)) for v in ladder]
+            if os.path.exists(out) or "rgb" not in ladder or len(ladder) < 2 or not all(done):
+                continue
+            res = agreement(task, seed, opts.windows, suffix=suffix, variants=ladder)
+            with open(out, "w") as f:
+                json.dump(res, f, indent=1)
+            print(f"wrote {out}", flush=True)
+    out = os.path.join(opts.results, "misalignment.json")
+    if not os.path.exists(out):
+        res = misalignment(tasks, opts.frame_pairs, episodes=opts.demo_episodes,
+                           out_dir=opts.results)
+        with open(out, "w") as f:
+            json.dump(res, f, indent=1)
+        print(f"wrote {out}", flush=True)
 
 
 # ----------------------------------------------------------------------------- reliance
@@ -177,6 +204,142 @@ def reliance(ckpt_path, pairs, seed=0):
     return {k: float(np.mean(v)) for k, v in moves.items()} | {"samples": len(moves["touch"])}
 
 
+# ----------------------------------------------------------------------------- agreement
+def held_out_episodes(task, n, size, offset):
+    """Expert rollouts on validation seeds no other measure uses: [[obs, ...], ...]."""
+    import envs
+    from eval import VALIDATION_SEED_BASE
+
+    env = envs.make(task, rgb_size=size, tactile_size=size)
+    episodes = []
+    for i in range(n):
+        obs, _ = env.reset(seed=VALIDATION_SEED_BASE + offset + i)
+        expert, frames = envs.expert_policy(env, blind=True), [obs]
+        for _ in range(env.max_steps):
+            obs, _, term, trunc, _ = env.step(expert(obs))
+            frames.append(obs)
+            if term or trunc:
+                break
+        episodes.append(frames)
+    env.close()
+    return episodes
+
+
+def ssim(a, b, k=7, c1=0.01**2, c2=0.03**2):
+    """Mean SSIM of images in [0, 1], (..., H, W, 3), over k x k uniform windows per channel."""
+    lead = a.shape[:-3]
+    a, b = (torch.from_numpy(x).double().movedim(-1, -3).flatten(0, -4) for x in (a, b))
+    pool = lambda x: torch.nn.functional.avg_pool2d(x, k, 1)
+    ma, mb = pool(a), pool(b)
+    va, vb, cov = pool(a * a) - ma**2, pool(b * b) - mb**2, pool(a * b) - ma * mb
+    s = ((2 * ma * mb + c1) * (2 * cov + c2)) / ((ma**2 + mb**2 + c1) * (va + vb + c2))
+    return s.mean((-3, -2, -1)).reshape(lead).numpy()
+
+
+def frame_scores(pred, ref):
+    """Per window and horizon: MSE, MAE, PSNR (dB) and SSIM of uint8 frames (N, F, H, W, 3)."""
+    p, r = pred.astype(float) / 255, ref.astype(float) / 255
+    mse = ((p - r) ** 2).mean((-3, -2, -1))
+    return {"mse": mse, "mae": np.abs(p - r).mean((-3, -2, -1)),
+            "psnr": 10 * np.log10(1 / np.maximum(mse, 1e-10)), "ssim": ssim(p, r)}
+
+
+@torch.no_grad()
+def agreement(task, seed, windows=60, runs_dir="runs", suffix="",
+              variants=("rgb", "naive", "videoclean", "full")):
+    """Table 3: each variant's predicted future video against the rgb model's and against the
+    ground truth, on the same held-out windows with the same noise. Returns per variant and
+    reference {metric: (F,) mean by horizon} and, with naive among them, the relative MSE
+    change of videoclean and full against naive with its bootstrap interval over windows."""
+    import envs
+    from eval import WAMPolicy, plan_together
+    from tactile_wam import load_checkpoint, model_from_checkpoint
+
+    torch.set_num_threads(1)
+    instruction = envs.TASKS[task].instruction
+    models = {v: model_from_checkpoint(load_checkpoint(
+        os.path.join(runs_dir, f"rep-{task}-{v}-s{seed}{suffix}", "ckpt.pt")), "raw")
+        for v in variants}
+    cfg = models["rgb"].cfg
+    f = cfg.frames_per_block
+    episodes = held_out_episodes(task, max(1, windows // 3), cfg.image_size, 20_000)
+    starts = [(e, t) for e in episodes for t in (0, len(e) // 3, 2 * len(e) // 3)
+              if t + f < len(e)][:windows]
+    truth = np.stack([[e[t + 1 + j]["rgb"] for j in range(f)] for e, t in starts])
+    pred = {}
+    for v, model in models.items():
+        frames = []
+        for i, (e, t) in enumerate(starts):
+            policy = WAMPolicy(model, instruction, decode=True)
+            policy.reset(seed + i)  # the same noise for every variant: video noise comes first
+            policy.obs = e[: t + 1]
+            plan_together([policy])
+            frames.append(policy.predicted[0][:f])
+        pred[v] = np.stack(frames)
+    scores = {(v, ref): frame_scores(pred[v], pred["rgb"] if ref == "rgb" else truth)
+              for v in variants for ref in ("rgb", "truth") if (v, ref) != ("rgb", "rgb")}
+    result = {"task": task, "seed": seed, "windows": len(starts), "horizons": f,
+              "scores": {f"{v} vs {ref}": {k: x.mean(0).tolist() for k, x in sc.items()}
+                         for (v, ref), sc in scores.items()}}
+    rng = np.random.default_rng(0)
+    idx = rng.integers(len(starts), size=(10_000, len(starts)))  # windows, resampled
+    for v in ("videoclean", "full") if "naive" in variants else ():
+        for ref in ("rgb", "truth"):
+            for h, name in ((slice(None), "all"), (slice(-1, None), "longest")):
+                base = scores["naive", ref]["mse"][:, h].mean(1)
+                mine = scores[v, ref]["mse"][:, h].mean(1)
+                rel = mine[idx].mean(1) / base[idx].mean(1) - 1
+                result[f"{v} vs naive, MSE to {ref}, {name} horizons"] = {
+                    "change": float(mine.mean() / base.mean() - 1),
+                    "lo": float(np.percentile(rel, 2.5)), "hi": float(np.percentile(rel, 97.5))}
+    return result
+
+
+# ----------------------------------------------------------------------------- misalignment
+def _rank(x):
+    return np.argsort(np.argsort(x)).astype(float)
+
+
+def correlations(x, y):
+    """(Pearson, Spearman) of two 1-D arrays."""
+    return float(np.corrcoef(x, y)[0, 1]), float(np.corrcoef(_rank(x), _rank(y))[0, 1])
+
+
+def misalignment(tasks, pairs=5000, seed=42, episodes=200, out_dir=RESULTS_DIR):
+    """Sec. 5's pixel-contact misalignment: over `pairs` consecutive frame pairs of demos
+    (drawn evenly over the tasks), how RGB pixel change and ||Phi|| track the simulator's
+    contact change (summed normal force, slip and shear change of both pads)."""
+    import plots
+    import train
+    from eval import unit
+    from proxy import phi
+
+    rng = np.random.default_rng(seed)
+    rows = []
+    for task in tasks:
+        eps = train.demos(task, episodes, seed, (32, 64))
+        cand = [(e, t) for e in eps for t in range(len(e["rgb"]) - 1)]
+        for i in rng.permutation(len(cand))[: pairs // len(tasks)]:
+            e, t = cand[i]
+            pixel = np.abs(e["rgb"][t + 1].astype(float) - e["rgb"][t]).mean() / 255
+            f = phi(unit(e["tactile"][t]), unit(e["tactile"][t + 1])).norm().item()
+            contact = {"normal force": np.abs(e["normal_force"][t + 1] - e["normal_force"][t]).sum(),
+                       "slip": np.abs(e["slip"][t + 1] - e["slip"][t]).sum(),
+                       "shear": np.linalg.norm(e["shear"][t + 1] - e["shear"][t], axis=-1).sum()}
+            rows.append((task, pixel, f, contact))
+    pixel = np.array([r[1] for r in rows])
+    phis = np.array([r[2] for r in rows])
+    result = {"pairs": len(rows), "tasks": list(tasks)}
+    for key in rows[0][3]:
+        c = np.array([r[3][key] for r in rows])
+        result[key] = {"pixel": correlations(pixel, c), "phi": correlations(phis, c)}
+    force = np.array([r[3]["normal force"] for r in rows])
+    os.makedirs(out_dir, exist_ok=True)
+    result["figure"] = os.path.join(out_dir, "misalignment.png")
+    plots.misalignment_scatter(pixel, phis, force, [r[0] for r in rows], result["figure"])
+    return result
+
+
 # ----------------------------------------------------------------------------- report
 def paired_bootstrap(a, b, reps=10_000, seed=0):
     """Success-rate difference a - b with a 95 % interval. a, b: {training seed: (trials,)
@@ -196,11 +359,45 @@ def paired_bootstrap(a, b, reps=10_000, seed=0):
             "trials": int(x.shape[1])}
 
 
+def agreement_lines(a):
+    """Markdown for one agreement record (Table 3)."""
+    lines = ["", f"VideoClean agreement on `{a['task']}`, training seed {a['seed']}: predicted "
+             f"future frames against the `rgb` model's and against the ground truth, "
+             f"{a['windows']} held-out windows, the same noise for every model; horizons 1-"
+             f"{a['horizons']} (control steps ahead).", "",
+             "| model | against | MSE by horizon (x 1e-3) | PSNR (dB) | SSIM |", "|---|---|---|---|---|"]
+    for key, sc in a["scores"].items():
+        v, ref = key.split(" vs ")
+        mse = " / ".join(f"{1e3 * x:.2f}" for x in sc["mse"])
+        lines.append(f"| {v} | {ref} | {mse} | {np.mean(sc['psnr']):.1f} | "
+                     f"{np.mean(sc['ssim']):.3f} |")
+    changes = {k: c for k, c in a.items() if isinstance(c, dict) and "change" in c}
+    if changes:
+        lines += ["", "| relative MSE change | change | 95 % interval (bootstrap over windows) |",
+                  "|---|---|---|"]
+    for key, c in changes.items():
+        lines.append(f"| {key} | {100 * c['change']:+.1f} % | {100 * c['lo']:+.1f} to "
+                     f"{100 * c['hi']:+.1f} % |")
+    return lines
+
+
+def misalignment_lines(m):
+    lines = ["", f"Pixel-contact misalignment: {m['pairs']} consecutive frame pairs of demos "
+             f"({', '.join(m['tasks'])}); correlation with the simulator's contact change "
+             f"(Pearson / Spearman). Figure: `{m['figure']}`.", "",
+             "| contact change | RGB pixel change | norm of Phi |", "|---|---|---|"]
+    for key, c in m.items():
+        if isinstance(c, dict):
+            lines.append(f"| {key} | {c['pixel'][0]:.2f} / {c['pixel'][1]:.2f} | "
+                         f"{c['phi'][0]:.2f} / {c['phi'][1]:.2f} |")
+    return lines
+
+
 def load_records(root=RESULTS_DIR):
-    records = []
-    for name in sorted(os.listdir(root)) if os.path.isdir(root) else []:
+    records, folder = [], os.path.join(root, "runs")
+    for name in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:
         if name.endswith(".json"):
-            with open(os.path.join(root, name)) as f:
+            with open(os.path.join(folder, name)) as f:
                 records.append(json.load(f))
     return records
 
@@ -222,8 +419,8 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
     lines = [f"# Results: the paper's ablations at tiny scale",
              "",
              f"Written by `python reproduce.py report` from {len(records)} finished runs under "
-             f"`{root}/`. Success on {EVAL_TRIALS} evaluation seeds per run (95 % Wilson "
-             f"interval over all trials of a cell); `n` counts training seeds.",
+             f"`{root}/`. Success on {len(records[0]['eval'])} evaluation seeds per run (95 % "
+             f"Wilson interval over all trials of a cell); `n` counts training seeds.",
              "", "| task | " + " | ".join(variants) + " |",
              "|---|" + "---|" * len(variants)]
     rows = []
@@ -275,13 +472,18 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
                 m = {k: np.mean([x[k] for x in rel]) for k in ("touch", "camera", "noise")}
                 lines.append(f"| {task} | {v} | {m['touch']:.3f} | {m['camera']:.3f} | "
                              f"{m['noise']:.3f} | {m['touch'] / max(m['camera'], 1e-9):.2f} |")
+    for name in sorted(os.listdir(root)):
+        if name.startswith("agreement-"):
+            with open(os.path.join(root, name)) as f:
+                lines += agreement_lines(json.load(f))
+    if os.path.exists(os.path.join(root, "misalignment.json")):
+        with open(os.path.join(root, "misalignment.json")) as f:
+            lines += misalignment_lines(json.load(f))
     val = [(r["task"], r["variant"], r["seed"], sum(r["validation"]), len(r["validation"]))
            for r in records]
     lines += ["", "Validation seeds (for choices only): " + ", ".join(
         f"{t} {v} s{s} {k}/{n}" for t, v, s, k, n in val), ""]
-    fig_dir = os.path.join(os.path.dirname(out) or ".", "media")
-    os.makedirs(fig_dir, exist_ok=True)
-    fig = os.path.join(fig_dir, "results.png")
+    fig = os.path.join(root, "success.png")
     plots.results_bars(rows, fig, "success on evaluation seeds (95 % Wilson)")
     lines += [f"![success per task and variant]({os.path.relpath(fig, os.path.dirname(out) or '.')})", ""]
     text = "\n".join(lines)
@@ -293,7 +495,8 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("command", nargs="?", default="sweep", choices=("sweep", "report", "reliance"))
+    p.add_argument("command", nargs="?", default="sweep",
+                   choices=("sweep", "report", "reliance", "misalignment", "agreement"))
     p.add_argument("--tasks", help="comma-separated (default: every needs_touch task, then the "
                    "control task)")
     p.add_argument("--variants", default=",".join(VARIANT_ORDER),
@@ -303,18 +506,21 @@ def main(argv=None):
     p.add_argument("--budget-min", type=float, help="start no run after this many minutes")
     p.add_argument("--trials", type=int, default=EVAL_TRIALS)
     p.add_argument("--val-trials", type=int, default=VAL_TRIALS)
-    p.add_argument("--pairs", type=int, default=RELIANCE_PAIRS)
+    p.add_argument("--pairs", type=int, default=RELIANCE_PAIRS, help="reliance: episode pairs")
+    p.add_argument("--frame-pairs", type=int, default=5000, help="misalignment: frame pairs")
+    p.add_argument("--windows", type=int, default=60, help="agreement: held-out windows")
     p.add_argument("--results", default=RESULTS_DIR)
     p.add_argument("--report-to", default="RESULTS.md")
     p.add_argument("--small", action="store_true", help="a task, two variants, a few steps")
     p.add_argument("--ckpt", help="reliance: the checkpoint")
     p.add_argument("--out", help="reliance: the JSON to write")
     opts = p.parse_args(argv)
-    opts.train_args = []
+    opts.train_args, opts.demo_episodes = [], 200
     if opts.small:
         opts.tasks = opts.tasks or "peg"
         opts.variants, opts.seeds, opts.workers = "rgb,full", [42], 1
         opts.trials, opts.val_trials, opts.pairs = 2, 1, 1
+        opts.windows, opts.frame_pairs, opts.demo_episodes = 3, 40, 4
         opts.train_args = ["--steps", "3", "--episodes", "4", "--vae-steps", "2",
                            "--ckpt-every", "3", "--log-every", "1"]
     if opts.command == "reliance":
@@ -322,6 +528,23 @@ def main(argv=None):
         with open(opts.out, "w") as f:
             json.dump(res, f)
         print(res)
+    elif opts.command == "misalignment":
+        import envs
+
+        tasks = opts.tasks.split(",") if opts.tasks else list(envs.TASKS)
+        res = misalignment(tasks, opts.frame_pairs)
+        os.makedirs(opts.results, exist_ok=True)
+        with open(os.path.join(opts.results, "misalignment.json"), "w") as f:
+            json.dump(res, f, indent=1)
+        print(json.dumps(res, indent=1))
+    elif opts.command == "agreement":
+        os.makedirs(opts.results, exist_ok=True)
+        for task in (opts.tasks or "peg").split(","):
+            for seed in opts.seeds:
+                res = agreement(task, seed, opts.windows)
+                with open(os.path.join(opts.results, f"agreement-{task}-s{seed}.json"), "w") as f:
+                    json.dump(res, f, indent=1)
+                print(json.dumps({k: v for k, v in res.items() if k != "scores"}, indent=1))
     elif opts.command == "report":
         report(opts.results, opts.report_to)
     else:

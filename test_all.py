@@ -927,6 +927,17 @@ def test_ridge_probe_recovers_a_linear_target_and_not_noise():
     assert bench.kernel_ridge_r2(k, rng.normal(size=(100, 1)))[0] < 0.1
 
 
+def test_parallel_collection_writes_the_serial_files(tmp_path):
+    serial = envs.collect("sort", 12, 5, str(tmp_path / "serial"))
+    parallel = envs.collect("sort", 12, 5, str(tmp_path / "parallel"), workers=2)
+    assert [os.path.basename(p) for p in parallel] == [os.path.basename(p) for p in serial]
+    for a, b in zip(serial, parallel):
+        za, zb = np.load(a), np.load(b)
+        assert sorted(za.files) == sorted(zb.files)
+        for key in za.files:
+            assert np.array_equal(za[key], zb[key]), key
+
+
 def test_collect_writes_documented_keys(tmp_path):
     paths = envs.collect("peg", 2, 0, str(tmp_path))
     again = envs.collect("peg", 1, 0, str(tmp_path / "again"))
@@ -1437,7 +1448,10 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
     assert records["full"]["reliance"]["noise"] > 0
     text = (workdir / "RESULTS.md").read_text()
     assert "| full - rgb | peg |" in text and "| **suite** |" in text
-    _png(workdir / "media" / "results.png")
-    stamp = os.path.getmtime("res/peg-full-s42.json")
+    assert "VideoClean agreement on `peg`" in text and "| full | rgb |" in text
+    assert "Pixel-contact misalignment: 40 consecutive frame pairs" in text
+    _png(workdir / "res" / "success.png")
+    _png(workdir / "res" / "misalignment.png")
+    stamp = os.path.getmtime("res/runs/peg-full-s42.json")
     assert reproduce.main(args) == 0
-    assert os.path.getmtime("res/peg-full-s42.json") == stamp
+    assert os.path.getmtime("res/runs/peg-full-s42.json") == stamp

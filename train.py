@@ -52,7 +52,9 @@ def demos(task: str, episodes: int, seed: int, size: tuple) -> list:
                                  f"{size[0]}x{size[1]}")
     paths = sorted(glob.glob(os.path.join(out, "*.npz")))
     if len(paths) != episodes:
-        paths = envs.collect(task, episodes, seed, out, rgb_size=size, tactile_size=size)
+        workers = min(4, os.cpu_count() or 1)  # the files do not depend on it (tested)
+        paths = envs.collect(task, episodes, seed, out, workers=workers, rgb_size=size,
+                             tactile_size=size)
     return [load_demo(p, task, size) for p in paths]
 
 
