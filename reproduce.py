@@ -7,8 +7,8 @@
 
 Each run trains one (task, variant, training seed) with the default tiny recipe, then
 evaluates it on 100 evaluation seeds and 50 validation seeds and measures its touch reliance.
-A run's record lands in results/runs/<task>-<variant>-s<seed>.json the moment it is done (commit
-them as they arrive); a rerun skips finished records and resumes half-trained checkpoints,
+A run's record lands in results/runs/<task>-<variant>-s<seed>.json the moment it is done
+(commit them as they arrive); a rerun skips finished records and resumes half-trained checkpoints,
 so the sweep spans sessions. Training seed s collects its own demos and VAE, shared by every
 variant of that seed, so variants compare paired: same data, same evaluation seeds.
 """
@@ -32,8 +32,6 @@ EVAL_TRIALS, VAL_TRIALS = 100, 50
 RELIANCE_PAIRS = 12
 PAIRS = (("full", "rgb"), ("videoclean", "naive"), ("naive", "rgb"), ("full", "videoclean"),
          ("force_only", "bias_only"))  # the paired differences the report gives
-
-
 TIERS = (("rgb", "full", "naive", "videoclean"), ("force_only", "bias_only"),
          ("no_videoclean",))  # the headline pair and the ladder, then the components
 KIND_FIRST = ("peg", "sort", "lift", "search")  # insertion, property, force, search; then the rest
@@ -68,29 +66,30 @@ def one_run(task, variant, seed, opts):
     run_dir = os.path.join("runs", name)
     os.makedirs(run_dir, exist_ok=True)
     log = os.path.join(run_dir, "reproduce.log")
-    py, t0 = sys.executable, time.time()
-    train = [py, os.path.join(HERE, "train.py"), "--tiny", "--tasks", task, "--variant", variant, "--seed",
-             str(seed), "--name", name, "--threads", "1", "--resume", *opts.train_args]
-    run(train, log)
-    minutes = (time.time() - t0) / 60
+    py = sys.executable
+    run([py, os.path.join(HERE, "train.py"), "--tiny", "--tasks", task, "--variant", variant,
+         "--seed", str(seed), "--name", name, "--threads", "1", "--resume", *opts.train_args],
+        log)
     ckpt = os.path.join(run_dir, "ckpt.pt")
     evals = {}
     for split, trials in (("eval", opts.trials), ("validation", opts.val_trials)):
         path = os.path.join(run_dir, f"{split}.json")
-        run([py, os.path.join(HERE, "eval.py"), "--task", task, "--ckpt", ckpt, "--trials", str(trials),
-             "--no-video", "--out", path, *(["--validation"] if split == "validation" else [])],
-            log)
+        run([py, os.path.join(HERE, "eval.py"), "--task", task, "--ckpt", ckpt, "--trials",
+             str(trials), "--no-video", "--out", path,
+             *(["--validation"] if split == "validation" else [])], log)
         with open(path) as f:
             evals[split] = [r["success"] for r in json.load(f)["results"]]
     rel_path = os.path.join(run_dir, "reliance.json")
-    run([py, os.path.abspath(__file__), "reliance", "--ckpt", ckpt, "--pairs", str(opts.pairs), "--out",
-         rel_path], log)
+    run([py, os.path.abspath(__file__), "reliance", "--ckpt", ckpt, "--pairs", str(opts.pairs),
+         "--out", rel_path], log)
     with open(rel_path) as f:
         reliance = json.load(f)
     with open(os.path.join(run_dir, "log.jsonl")) as f:
-        last = [json.loads(line) for line in f][-1]
-    record = {"task": task, "variant": variant, "seed": seed, "steps": last["step"],
-              "final_loss": last["loss"], "train_minutes": round(minutes, 1),
+        rows = [json.loads(line) for line in f]
+    steps = np.diff([0] + [r["step"] for r in rows])  # across resumes too
+    train_min = float(np.dot(steps, [r["ms_per_step"] for r in rows])) / 60_000
+    record = {"task": task, "variant": variant, "seed": seed, "steps": rows[-1]["step"],
+              "final_loss": rows[-1]["loss"], "train_minutes": round(train_min, 1),
               "eval_seeds": "eval.EVAL_SEED_BASE + i", "eval": evals["eval"],
               "validation": evals["validation"], "reliance": reliance,
               "execute": "the preset's (tiny: 2)", "weights": "raw", "ckpt": ckpt}
@@ -155,23 +154,16 @@ def diagnostics(tasks, opts):
 
 
 # ----------------------------------------------------------------------------- reliance
-@torch.no_grad()
-def reliance(ckpt_path, pairs, seed=0):
-    """How much a model's action chunk moves when touch, the camera, or the sampling noise is
-    swapped, at the same step of two held-out episodes (tactile-blind expert rollouts on
-    validation seeds). Mean L2 over the chunk's used action dimensions; touch is 0 for rgb."""
+def held_out_episodes(task, n, size, offset):
+    """Tactile-blind expert rollouts (actions independent of the hidden answer) on validation
+    seeds VALIDATION_SEED_BASE + offset + i, which no evaluation uses: [[obs, ...], ...]."""
     import envs
-    from eval import VALIDATION_SEED_BASE, WAMPolicy
-    from tactile_wam import load_checkpoint, model_from_checkpoint
+    from eval import VALIDATION_SEED_BASE
 
-    torch.set_num_threads(1)
-    ckpt = load_checkpoint(ckpt_path)
-    model = model_from_checkpoint(ckpt, "raw")
-    task = ckpt["tasks"][0]
-    env = envs.make(task, rgb_size=model.cfg.image_size, tactile_size=model.cfg.image_size)
+    env = envs.make(task, rgb_size=size, tactile_size=size)
     episodes = []
-    for i in range(2 * pairs):
-        obs, _ = env.reset(seed=VALIDATION_SEED_BASE + 10_000 + i)
+    for i in range(n):
+        obs, _ = env.reset(seed=VALIDATION_SEED_BASE + offset + i)
         expert, frames = envs.expert_policy(env, blind=True), [obs]
         for _ in range(env.max_steps):
             obs, _, term, trunc, _ = env.step(expert(obs))
@@ -179,8 +171,26 @@ def reliance(ckpt_path, pairs, seed=0):
             if term or trunc:
                 break
         episodes.append(frames)
-    dims = np.flatnonzero(env.action_mask[:7])
-    policy = WAMPolicy(model, env.instruction)
+    env.close()
+    return episodes
+
+
+@torch.no_grad()
+def reliance(ckpt_path, pairs, seed=0):
+    """How much a model's action chunk moves when touch, the camera, or the sampling noise is
+    swapped, at the same step of two held-out episodes (tactile-blind expert rollouts on
+    validation seeds). Mean L2 over the chunk's used action dimensions; touch is 0 for rgb."""
+    import envs
+    from eval import WAMPolicy
+    from tactile_wam import load_checkpoint, model_from_checkpoint
+
+    torch.set_num_threads(1)
+    ckpt = load_checkpoint(ckpt_path)
+    model = model_from_checkpoint(ckpt, "raw")
+    task = ckpt["tasks"][0]
+    episodes = held_out_episodes(task, 2 * pairs, model.cfg.image_size, 10_000)
+    dims = np.flatnonzero(envs.make(task).action_mask[:7])
+    policy = WAMPolicy(model, envs.TASKS[task].instruction)
 
     def chunk(frames, noise_seed):
         policy.reset(noise_seed)
@@ -205,26 +215,6 @@ def reliance(ckpt_path, pairs, seed=0):
 
 
 # ----------------------------------------------------------------------------- agreement
-def held_out_episodes(task, n, size, offset):
-    """Expert rollouts on validation seeds no other measure uses: [[obs, ...], ...]."""
-    import envs
-    from eval import VALIDATION_SEED_BASE
-
-    env = envs.make(task, rgb_size=size, tactile_size=size)
-    episodes = []
-    for i in range(n):
-        obs, _ = env.reset(seed=VALIDATION_SEED_BASE + offset + i)
-        expert, frames = envs.expert_policy(env, blind=True), [obs]
-        for _ in range(env.max_steps):
-            obs, _, term, trunc, _ = env.step(expert(obs))
-            frames.append(obs)
-            if term or trunc:
-                break
-        episodes.append(frames)
-    env.close()
-    return episodes
-
-
 def ssim(a, b, k=7, c1=0.01**2, c2=0.03**2):
     """Mean SSIM of images in [0, 1], (..., H, W, 3), over k x k uniform windows per channel."""
     lead = a.shape[:-3]
@@ -323,9 +313,10 @@ def misalignment(tasks, pairs=5000, seed=42, episodes=200, out_dir=RESULTS_DIR):
             e, t = cand[i]
             pixel = np.abs(e["rgb"][t + 1].astype(float) - e["rgb"][t]).mean() / 255
             f = phi(unit(e["tactile"][t]), unit(e["tactile"][t + 1])).norm().item()
-            contact = {"normal force": np.abs(e["normal_force"][t + 1] - e["normal_force"][t]).sum(),
-                       "slip": np.abs(e["slip"][t + 1] - e["slip"][t]).sum(),
-                       "shear": np.linalg.norm(e["shear"][t + 1] - e["shear"][t], axis=-1).sum()}
+            change = {k: e[k][t + 1] - e[k][t] for k in ("normal_force", "slip", "shear")}
+            contact = {"normal force": np.abs(change["normal_force"]).sum(),
+                       "slip": np.abs(change["slip"]).sum(),
+                       "shear": np.linalg.norm(change["shear"], axis=-1).sum()}
             rows.append((task, pixel, f, contact))
     pixel = np.array([r[1] for r in rows])
     phis = np.array([r[2] for r in rows])
@@ -365,7 +356,8 @@ def agreement_lines(a):
              f"future frames against the `rgb` model's and against the ground truth, "
              f"{a['windows']} held-out windows, the same noise for every model; horizons 1-"
              f"{a['horizons']} (control steps ahead).", "",
-             "| model | against | MSE by horizon (x 1e-3) | PSNR (dB) | SSIM |", "|---|---|---|---|---|"]
+             "| model | against | MSE by horizon (x 1e-3) | PSNR (dB) | SSIM |",
+             "|---|---|---|---|---|"]
     for key, sc in a["scores"].items():
         v, ref = key.split(" vs ")
         mse = " / ".join(f"{1e3 * x:.2f}" for x in sc["mse"])
@@ -416,19 +408,22 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
         by.setdefault((r["task"], r["variant"]), {})[r["seed"]] = np.array(r["eval"], bool)
     tasks = list(dict.fromkeys(r["task"] for r in records))
     variants = [v for v in VARIANT_ORDER if any(v == r["variant"] for r in records)]
-    lines = [f"# Results: the paper's ablations at tiny scale",
+    complete = [t for t in tasks if all((t, v) in by for v in variants)]
+    lines = ["# Results: the paper's ablations at tiny scale",
              "",
              f"Written by `python reproduce.py report` from {len(records)} finished runs under "
              f"`{root}/`. Success on {len(records[0]['eval'])} evaluation seeds per run (95 % "
-             f"Wilson interval over all trials of a cell); `n` counts training seeds.",
+             f"Wilson interval over all trials of a cell); `n` counts training seeds. The suite "
+             f"row sums the tasks where every variant has finished a run: "
+             f"{', '.join(complete) or 'none yet'}.",
              "", "| task | " + " | ".join(variants) + " |",
              "|---|" + "---|" * len(variants)]
     rows = []
     for task in tasks + ["suite"]:
         cells = []
         for v in variants:
-            if task == "suite":  # suite total: only tasks with this variant finished
-                runs = [x for t in tasks for x in by.get((t, v), {}).values()]
+            if task == "suite":  # over the tasks where every variant has a finished run
+                runs = [x for t in complete for x in by[(t, v)].values()]
             else:
                 runs = list(by.get((task, v), {}).values())
             if not runs:
@@ -444,7 +439,8 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
     lines += ["", "Paired differences of success rate (bootstrap over training seeds and "
               "evaluation seeds, 10,000 resamples; a task enters only where both variants "
               "finished the same training seeds):", "",
-              "| difference | task | diff | 95 % interval | seeds x trials |", "|---|---|---|---|---|"]
+              "| difference | task | diff | 95 % interval | seeds x trials |",
+              "|---|---|---|---|---|"]
     for a, b in PAIRS:
         for task in tasks + ["suite"]:
             if task == "suite":
@@ -464,14 +460,16 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
     lines += ["", "Touch reliance: mean L2 change of the action chunk when the tactile stream, "
               "the camera stream or the sampling noise is swapped (same step, two held-out "
               "episodes); averaged over training seeds.", "",
-              "| task | variant | touch | camera | noise | touch / camera |", "|---|---|---|---|---|---|"]
+              "| task | variant | touch | camera | noise | touch / camera | touch / noise |",
+              "|---|---|---|---|---|---|---|"]
     for task in tasks:
         for v in variants:
             rel = [r["reliance"] for r in records if (r["task"], r["variant"]) == (task, v)]
             if rel:
                 m = {k: np.mean([x[k] for x in rel]) for k in ("touch", "camera", "noise")}
                 lines.append(f"| {task} | {v} | {m['touch']:.3f} | {m['camera']:.3f} | "
-                             f"{m['noise']:.3f} | {m['touch'] / max(m['camera'], 1e-9):.2f} |")
+                             f"{m['noise']:.3f} | {m['touch'] / max(m['camera'], 1e-9):.2f} | "
+                             f"{m['touch'] / max(m['noise'], 1e-9):.2f} |")
     for name in sorted(os.listdir(root)):
         if name.startswith("agreement-"):
             with open(os.path.join(root, name)) as f:
@@ -485,7 +483,8 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
         f"{t} {v} s{s} {k}/{n}" for t, v, s, k, n in val), ""]
     fig = os.path.join(root, "success.png")
     plots.results_bars(rows, fig, "success on evaluation seeds (95 % Wilson)")
-    lines += [f"![success per task and variant]({os.path.relpath(fig, os.path.dirname(out) or '.')})", ""]
+    rel = os.path.relpath(fig, os.path.dirname(out) or ".")
+    lines += [f"![success per task and variant]({rel})", ""]
     text = "\n".join(lines)
     with open(out, "w") as f:
         f.write(text)
