@@ -1,7 +1,7 @@
 """Reproduce the paper's ablations (Tables 1-3, Sec. 5) at tiny scale: one resumable sweep.
 
-    python reproduce.py                     # the sweep in priority order, then the report
-    python reproduce.py --budget-min 100    # start no run after 100 minutes
+    python reproduce.py                     # 2 hours of the sweep in priority order, the report
+    python reproduce.py --budget-min 0      # the whole plan (about 20 hours here)
     python reproduce.py report              # RESULTS.md and figures from what has finished
     python reproduce.py --small             # a task, two variants, a few steps (the test)
 
@@ -502,7 +502,9 @@ def main(argv=None):
                    help="no_videoclean comes last of all (the issue's 'if the budget allows')")
     p.add_argument("--seeds", type=lambda s: [int(x) for x in s.split(",")], default=SEEDS)
     p.add_argument("--workers", type=int, default=2, help="runs side by side, a thread each")
-    p.add_argument("--budget-min", type=float, help="start no run after this many minutes")
+    p.add_argument("--budget-min", type=float, default=120,
+                   help="start no run after this many minutes (0: no limit); the whole plan "
+                        "takes about 20 hours of this machine, so a session sweeps a part")
     p.add_argument("--trials", type=int, default=EVAL_TRIALS)
     p.add_argument("--val-trials", type=int, default=VAL_TRIALS)
     p.add_argument("--pairs", type=int, default=RELIANCE_PAIRS, help="reliance: episode pairs")

@@ -1455,3 +1455,14 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
     stamp = os.path.getmtime("res/runs/peg-full-s42.json")
     assert reproduce.main(args) == 0
     assert os.path.getmtime("res/runs/peg-full-s42.json") == stamp
+
+
+def test_reproduce_plan_puts_whole_ladders_first():
+    import reproduce
+
+    runs = reproduce.plan(["pick", "lift", "peg"], reproduce.VARIANT_ORDER, [42, 43])
+    assert len(runs) == 3 * 7 * 2 and len(set(runs)) == len(runs)
+    assert runs[:8] == [("peg", v, 42) for v in ("rgb", "full", "naive", "videoclean")] + [
+        ("lift", v, 42) for v in ("rgb", "full", "naive", "videoclean")]
+    assert runs[12][1] == "force_only" and runs[20] == ("pick", "no_videoclean", 42)
+    assert {s for _, _, s in runs[:21]} == {42}  # a training seed at a time
