@@ -55,7 +55,7 @@ STATE_DIM = 8
 MAX_STEP_M = 0.01  # xyz displacement of the target per control step at |a| = 1
 MAX_TURN_RAD = 0.1  # pitch / yaw rotation of the target per control step at |a| = 1
 LEASH_M, LEASH_RAD = 0.02, 0.2  # targets stay this close to the joints, so forces stay bounded
-VERSION = 4  # of the tasks and sensors; cached demos are keyed by it, so bump it on a change
+VERSION = 5  # of the tasks and sensors; cached demos are keyed by it, so bump it on a change
 TIMESTEP_S = 0.004
 NOSLIP_ITERATIONS = 30  # suppress the creep of soft friction, which moves a held box by its load
 CONTROL_HZ = 10

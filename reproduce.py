@@ -88,7 +88,10 @@ def one_run(task, variant, seed, opts):
         rows = [json.loads(line) for line in f]
     steps = np.diff([0] + [r["step"] for r in rows])  # across resumes too
     train_min = float(np.dot(steps, [r["ms_per_step"] for r in rows])) / 60_000
-    record = {"task": task, "variant": variant, "seed": seed, "steps": rows[-1]["step"],
+    import envs
+
+    record = {"task": task, "variant": variant, "seed": seed, "envs_version": envs.VERSION,
+              "steps": rows[-1]["step"],
               "final_loss": rows[-1]["loss"], "train_minutes": round(train_min, 1),
               "eval_seeds": "eval.EVAL_SEED_BASE + i", "eval": evals["eval"],
               "validation": evals["validation"], "reliance": reliance,

@@ -290,7 +290,7 @@ class PickControlTask(PickTask):
     the tactile-blind expert is the expert."""
     name = "pick"
     instruction = "pick up the box"
-    max_steps = 40
+    max_steps = 45  # the expert takes about 33
     needs_touch = False
     region_m = 0.04
 
@@ -308,7 +308,7 @@ class LiftTask(PickTask):
     the markers show the load it puts on the gel."""
     name = "lift"
     instruction = "lift the object gently, without letting it slip"
-    max_steps = 50
+    max_steps = 60  # the expert takes up to 44; a policy needs slack (test)
     mass_kg = (0.03, 0.3)
     gentle = 1.6  # success: peak pad force <= gentle * minimum holding force + GENTLE_SLACK_N
     gentle_slack_n = 0.15
@@ -366,7 +366,7 @@ class SortTask(PickTask):
     name = "sort"
     instruction = ("put the object in the yellow bin if it is plain, the red bin if its ribs run "
                    "up, the green bin if they run across, the blue bin if they run diagonally")
-    max_steps = 60
+    max_steps = 80  # the expert takes up to 58
     grip_n = 4.0
     place_z_m = 0.037  # set down on the bin's floor
     bin_m = 0.12  # the open fingers clear the bins' walls wherever the box lies
@@ -448,7 +448,7 @@ class SearchTask(PickTask):
     box on the tray's wall."""
     name = "search"
     instruction = "find the object in the dark and put it in the tray"
-    max_steps = 70
+    max_steps = 85  # the expert takes up to 63
     always_dim = True
     obj_rgba = "0.52 0.42 0.32 1"  # the table's colour
     mu = 0.8  # grippier than the default box: a 0.6 box pushed off-centre tips over

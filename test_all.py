@@ -1466,3 +1466,18 @@ def test_reproduce_plan_puts_whole_ladders_first():
         ("lift", v, 42) for v in ("rgb", "full", "naive", "videoclean")]
     assert runs[12][1] == "force_only" and runs[20] == ("pick", "no_videoclean", 42)
     assert {s for _, _, s in runs[:21]} == {42}  # a training seed at a time
+
+
+@pytest.mark.parametrize("name", sorted(envs.TASKS))
+def test_episodes_leave_a_learned_policy_time(name):
+    """The expert succeeds with a third of the time limit to spare: a learned policy is a few
+    steps slower, and sort's first 60-step limit (the expert took 56-58) failed every model."""
+    env = envs.make(name)
+    for seed in range(3):
+        obs, _ = env.reset(seed=seed)
+        policy = envs.expert_policy(env)
+        for t in range(env.max_steps):
+            obs, _, terminated, truncated, info = env.step(policy(obs))
+            if terminated or truncated:
+                break
+        assert info["success"] and t + 1 <= env.max_steps / 1.3, (seed, t + 1, env.max_steps)
