@@ -475,9 +475,13 @@ class TactileEnv(gymnasium.Env):
         surface texture."""
         n, d = TAXELS * TAXELS, self.data
         depth = np.stack([d.sensor(p["sensor"]).data[:n][p["order"]] for p in self._pads])
-        taxels = np.stack([d.xpos[p["body"]] + p["taxels"] @ d.xmat[p["body"]].reshape(3, 3).T
-                           for p in self._pads])
-        return self.task.texture(self, depth, taxels)
+        return self.task.texture(self, depth)
+
+    def taxel_positions(self):
+        """(2, TAXELS, TAXELS, 3) world positions of the taxels, laid out as depth_maps()."""
+        d = self.data
+        return np.stack([d.xpos[p["body"]] + p["taxels"] @ d.xmat[p["body"]].reshape(3, 3).T
+                         for p in self._pads])
 
     # -- observations -------------------------------------------------------------------------
     def _obs(self):

@@ -160,20 +160,13 @@ def diagnostics(tasks, opts):
 def held_out_episodes(task, n, size, offset):
     """Tactile-blind expert rollouts (actions independent of the hidden answer) on validation
     seeds VALIDATION_SEED_BASE + offset + i, which no evaluation uses: [[obs, ...], ...]."""
+    import bench
     import envs
     from eval import VALIDATION_SEED_BASE
 
     env = envs.make(task, rgb_size=size, tactile_size=size)
-    episodes = []
-    for i in range(n):
-        obs, _ = env.reset(seed=VALIDATION_SEED_BASE + offset + i)
-        expert, frames = envs.expert_policy(env, blind=True), [obs]
-        for _ in range(env.max_steps):
-            obs, _, term, trunc, _ = env.step(expert(obs))
-            frames.append(obs)
-            if term or trunc:
-                break
-        episodes.append(frames)
+    episodes = [[obs for obs, _ in bench.rollout(env, VALIDATION_SEED_BASE + offset + i, True)[2]]
+                for i in range(n)]
     env.close()
     return episodes
 
@@ -192,7 +185,7 @@ def reliance(ckpt_path, pairs, seed=0):
     model = model_from_checkpoint(ckpt, "raw")
     task = ckpt["tasks"][0]
     episodes = held_out_episodes(task, 2 * pairs, model.cfg.image_size, 10_000)
-    dims = np.flatnonzero(envs.make(task).action_mask[:7])
+    dims = [d for d in envs.TASKS[task].action_dims if d < envs.ACTION_DIM]
     policy = WAMPolicy(model, envs.TASKS[task].instruction)
 
     def chunk(frames, noise_seed):

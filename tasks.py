@@ -76,9 +76,9 @@ class Task:
     def objects_xml(self):
         raise NotImplementedError
 
-    def texture(self, env, depth, taxels):
+    def texture(self, env, depth):
         """The gel's depth map (2, T, T) m with any surface texture the contact solver does not
-        resolve; taxels (2, T, T, 3) are the taxels' world positions. Plain by default."""
+        resolve (env.taxel_positions() places the taxels). Plain by default."""
         return depth
 
     def sample(self, rng):
@@ -382,16 +382,15 @@ class SortTask(PickTask):
         bins = "".join(self._bin_xml(n, xy, rgba) for n, (xy, rgba) in self.classes.items())
         return super().objects_xml() + bins
 
-    def texture(self, env, depth, taxels):
-        """depth (2, T, T) m and taxel positions (2, T, T, 3) world: the ribs' extra depth
-        where a pad touches the box, a square wave along the face in the box's own frame (so
-        the stripes move with the box in the grasp)."""
-        d = env.data
-        local = (taxels - d.body("obj").xpos) @ d.body("obj").xmat.reshape(3, 3)  # box frame
+    def texture(self, env, depth):
+        """The ribs' extra depth where a pad presses a held face: a square wave along the face
+        in the box's own frame, so the stripes move with the box in the grasp."""
         kind = list(self.classes)[env.state["kind"]]
-        x, z = local[..., 0], local[..., 2]
         if kind == "plain":
             return depth
+        obj = env.data.body("obj")
+        local = (env.taxel_positions() - obj.xpos) @ obj.xmat.reshape(3, 3)  # box frame
+        x, z = local[..., 0], local[..., 2]
         along = {"vertical": x, "horizontal": z, "diagonal": (x + z) / np.sqrt(2)}[kind]
         ribs = np.cos(2 * np.pi * along / self.rib_pitch_m) > 0
         hx, hy, hz = self.obj_half

@@ -840,18 +840,6 @@ def test_random_episodes(name):
         assert sum(w.number for w in env.data.warning) == 0
 
 
-def test_peg_expert_succeeds():
-    env = envs.make("peg")
-    for seed in range(2):
-        obs, info = env.reset(seed=seed)
-        policy = envs.expert_policy(env)
-        for _ in range(env.max_steps):
-            obs, _, term, trunc, info = env.step(policy(obs))
-            if term or trunc:
-                break
-        assert info["success"]
-
-
 def test_suite_declares_hidden_variables():
     needs = [name for name, task in envs.TASKS.items() if task.needs_touch]
     assert len(needs) >= 5 and len(envs.TASKS) > len(needs)  # and a control task
@@ -1472,12 +1460,9 @@ def test_reproduce_plan_puts_whole_ladders_first():
 def test_episodes_leave_a_learned_policy_time(name):
     """The expert succeeds with a third of the time limit to spare: a learned policy is a few
     steps slower, and sort's first 60-step limit (the expert took 56-58) failed every model."""
+    import bench
+
     env = envs.make(name)
     for seed in range(3):
-        obs, _ = env.reset(seed=seed)
-        policy = envs.expert_policy(env)
-        for t in range(env.max_steps):
-            obs, _, terminated, truncated, info = env.step(policy(obs))
-            if terminated or truncated:
-                break
-        assert info["success"] and t + 1 <= env.max_steps / 1.3, (seed, t + 1, env.max_steps)
+        success, steps, _ = bench.rollout(env, seed)
+        assert success and steps <= env.max_steps / 1.3, (seed, steps, env.max_steps)
