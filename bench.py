@@ -401,7 +401,7 @@ def probe_table(feats, hidden, categorical):
         targets.append((col[:, None] == np.unique(col)[None]).astype(float) if cat
                        else col[:, None])
     out = {}
-    for m in MODALITIES:
+    for m in feats:
         r2 = np.full((len(PROBES), len(targets)), -np.inf)
         acc = np.full((len(PROBES), len(targets)), np.nan)
         for x in feats[m]:  # one time step: (N, D)
@@ -418,6 +418,24 @@ def probe_table(feats, hidden, categorical):
     return out
 
 
+def latent_features(feats, ckpt_path, env):
+    """The camera and touch frames of `feats` encoded by a trained run's frozen VAE, as the
+    model sees them: {"camera latent", "touch latent": (T, N, D)}. Whether a stream's answer
+    survives the encoder tells a model that cannot learn a task from one whose input lost it."""
+    from tactile_wam import load_checkpoint, model_from_checkpoint
+
+    model = model_from_checkpoint(load_checkpoint(ckpt_path), "raw")
+    shapes = {"camera": (env.rgb_size, model.cfg.image_size),
+              "touch": (env.tactile_size, model.cfg.tactile_size)}
+    out = {}
+    for m, ((h, w), size) in shapes.items():
+        frames = torch.from_numpy(feats[m].astype(np.uint8)).unflatten(-1, (h, w, 3))
+        frames = frames.permute(0, 1, 4, 2, 3)[:, :, None]  # (T, N, 1, 3, H, W)
+        out[f"{m} latent"] = np.stack([model.encode(f, size)[0].flatten(1).numpy()
+                                       for f in frames]).astype(np.float32)
+    return out
+
+
 def success_rate(task, seeds, blind):
     env = envs.make(task)
     ok = sum(rollout(env, seed, blind)[0] for seed in range(seeds))
@@ -425,25 +443,33 @@ def success_rate(task, seeds, blind):
     return ok
 
 
-def certificate(tasks, episodes, seeds):
+def certificate(tasks, episodes, seeds, latents=None):
     """Per task and hidden variable: best-step probe R^2 from camera, state and touch along
-    tactile-blind expert rollouts; expert and blind success on the table's seeds."""
+    tactile-blind expert rollouts; expert and blind success on the table's seeds. `latents`,
+    a checkpoint path with {task} in it, adds the same probes on that run's VAE latents."""
     print(f"R^2 of 5-fold cross-validated probes, best time step, {episodes} tactile-blind "
           f"episodes per task (seeds {CERT_SEED}..); ridge = linear on standardised raw "
           f"pixels/state, rbf = RBF kernel ridge; success on seeds 0..{seeds - 1}")
-    cols = " ".join(f"{m + ' ' + p:>12s}" for m in MODALITIES for p in PROBES)
+    streams = MODALITIES + (("camera latent", "touch latent") if latents else ())
+    width = {m: max(12, len(m) + 6) for m in streams}
+    cols = " ".join(f"{m + ' ' + p:>{width[m]}s}" for m in streams for p in PROBES)
     print(f"{'task':7s} {'touch?':6s} {'variable':9s} {cols} {'expert':>7s} {'blind':>7s}")
     for task in tasks:
         t0 = time.perf_counter()
         feats, hidden, names, categorical = blind_rollouts(task, episodes)
+        if latents:
+            env = envs.make(task)
+            feats.update(latent_features(feats, latents.format(task=task), env))
+            env.close()
         table = probe_table(feats, hidden, categorical)
         expert, blind = success_rate(task, seeds, False), success_rate(task, seeds, True)
         touch = "yes" if envs.TASKS[task].needs_touch else "no"
         for v, name in enumerate(names):
-            cells = " ".join(f"{table[m, p][v]:12.2f}" for m in MODALITIES for p in PROBES)
+            cells = " ".join(f"{table[m, p][v]:{width[m]}.2f}" for m in streams
+                             for p in PROBES)
             print(f"{task:7s} {touch:6s} {name:9s} {cells} {expert:4d}/{seeds} {blind:4d}/{seeds}")
             if categorical[v]:
-                cells = " ".join(f"{table[m, p, 'acc'][v]:12.2f}" for m in MODALITIES
+                cells = " ".join(f"{table[m, p, 'acc'][v]:{width[m]}.2f}" for m in streams
                                  for p in PROBES)
                 chance = np.max(np.unique(hidden[:, v], return_counts=True)[1]) / episodes
                 print(f"{'':7s} {'':6s} {'accuracy':9s} {cells}  (chance {chance:.2f})")
@@ -524,6 +550,9 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--out", default="media")
+    p.add_argument("--latents", metavar="CKPT",
+                   help="certificate: also probe the VAE latents of this checkpoint; {task} "
+                        "in the path becomes each task (runs/rep-{task}-full-s42/ckpt.pt)")
     a = p.parse_args(argv)
     if a.command == "model":
         model_speed(a)
@@ -537,7 +566,7 @@ def main(argv=None):
         random_episodes(a.episodes or 1000, a.tasks.split(",") if a.tasks else None)
     elif a.command == "certificate":
         tasks = a.tasks.split(",") if a.tasks else list(envs.TASKS)
-        certificate(tasks, a.episodes or CERT_EPISODES, a.seeds)
+        certificate(tasks, a.episodes or CERT_EPISODES, a.seeds, a.latents)
     elif a.command == "collect":
         collect_time(a.task, a.episodes or 100, os.path.join(a.out, f"demos_{a.task}"))
     else:

@@ -210,6 +210,43 @@ def reliance(ckpt_path, pairs, seed=0):
     return {k: float(np.mean(v)) for k, v in moves.items()} | {"samples": len(moves["touch"])}
 
 
+@torch.no_grad()
+def endings(ckpt_path, trials):
+    """How a run's validation trials end, which a success count hides: per trial the hidden
+    answer, success, the peak pad force, the last grip command and where the TCP and the
+    held object (plug or box) are at the end (a box held over the right bin and never let go, a grip that is
+    the same for every mass)."""
+    import envs
+    from eval import VALIDATION_SEED_BASE, WAMPolicy
+    from tactile_wam import load_checkpoint, model_from_checkpoint
+
+    torch.set_num_threads(1)
+    ckpt = load_checkpoint(ckpt_path)
+    model = model_from_checkpoint(ckpt, "raw")
+    task = ckpt["tasks"][0]
+    size = model.cfg.image_size
+    env = envs.make(task, rgb_size=size, tactile_size=size)
+    policy, rows = WAMPolicy(model, env.instruction), []
+    held = "plug" if "plug" in [env.model.body(b).name for b in range(env.model.nbody)] else "obj"
+    for i in range(trials):
+        seed = VALIDATION_SEED_BASE + i
+        obs, info = env.reset(seed=seed)
+        policy.reset(seed)
+        grips, done = [], False
+        while not done:
+            action = policy(obs)
+            obs, _, terminated, truncated, info = env.step(action)
+            grips.append(float(action[6]))
+            done = terminated or truncated
+        rows.append({"seed": seed, **env.hidden(), "success": bool(info["success"]),
+                     "steps": len(grips), "peak_force_n": round(float(env.peak_force), 2),
+                     "last_grip": round(grips[-1], 2),
+                     "tcp": np.round(env.tcp(), 3).tolist(),
+                     "obj": np.round(env.data.body(held).xpos, 3).tolist()})
+    env.close()
+    return rows
+
+
 # ----------------------------------------------------------------------------- agreement
 def ssim(a, b, k=7, c1=0.01**2, c2=0.03**2):
     """Mean SSIM of images in [0, 1], (..., H, W, 3), over k x k uniform windows per channel."""
@@ -491,7 +528,8 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("command", nargs="?", default="sweep",
-                   choices=("sweep", "report", "reliance", "misalignment", "agreement"))
+                   choices=("sweep", "report", "reliance", "misalignment", "agreement",
+                            "endings"))
     p.add_argument("--tasks", help="comma-separated (default: every needs_touch task, then the "
                    "control task)")
     p.add_argument("--variants", default=",".join(VARIANT_ORDER),
@@ -509,8 +547,8 @@ def main(argv=None):
     p.add_argument("--results", default=RESULTS_DIR)
     p.add_argument("--report-to", default="RESULTS.md")
     p.add_argument("--small", action="store_true", help="a task, two variants, a few steps")
-    p.add_argument("--ckpt", help="reliance: the checkpoint")
-    p.add_argument("--out", help="reliance: the JSON to write")
+    p.add_argument("--ckpt", help="reliance, endings: the checkpoint")
+    p.add_argument("--out", help="reliance, endings: the JSON to write")
     opts = p.parse_args(argv)
     opts.train_args, opts.demo_episodes = [], 200
     if opts.small:
@@ -525,6 +563,13 @@ def main(argv=None):
         with open(opts.out, "w") as f:
             json.dump(res, f)
         print(res)
+    elif opts.command == "endings":
+        rows = endings(opts.ckpt, opts.val_trials)
+        for r in rows:
+            print(" ".join(f"{k} {v}" for k, v in r.items()))
+        if opts.out:
+            with open(opts.out, "w") as f:
+                json.dump(rows, f, indent=1)
     elif opts.command == "misalignment":
         import envs
 

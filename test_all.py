@@ -1444,6 +1444,25 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
     assert reproduce.main(args) == 0
     assert os.path.getmtime("res/runs/peg-full-s42.json") == stamp
 
+    # The diagnostics on the small run's checkpoint: how trials end, the latent certificate.
+    import bench
+    from eval import VALIDATION_SEED_BASE
+
+    ckpt = "runs/rep-peg-full-s42-small/ckpt.pt"
+    (row,) = reproduce.endings(ckpt, 1)
+    assert row["seed"] == VALIDATION_SEED_BASE and {"offset", "tilt", "peak_force_n"} <= set(row)
+    assert len(row["tcp"]) == len(row["obj"]) == 3 and 1 <= row["steps"] <= 200
+    feats, *_ = bench.blind_rollouts("peg", 2, max_steps=2)
+    env = envs.make("peg")
+    latents = bench.latent_features(feats, ckpt, env)
+    from tactile_wam import load_checkpoint, model_from_checkpoint
+
+    model = model_from_checkpoint(load_checkpoint(ckpt), "raw")
+    frame = torch.from_numpy(env.reset(seed=bench.CERT_SEED + 1)[0]["tactile"])
+    z, _ = model.encode(frame.permute(2, 0, 1)[None, None], model.cfg.tactile_size)
+    assert latents["touch latent"].shape == (3, 2, z.numel())
+    np.testing.assert_allclose(latents["touch latent"][0, 1], z.flatten(), rtol=1e-5, atol=1e-6)
+
 
 def test_reproduce_plan_puts_whole_ladders_first():
     import reproduce
