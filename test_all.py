@@ -978,8 +978,13 @@ def test_resume_gives_the_same_losses(workdir):
 
     full = train.main(TRAIN_SMALL + ["--steps", "6", "--name", "a"])
     train.main(TRAIN_SMALL + ["--steps", "6", "--name", "b", "--stop-after", "3"])
+    with open("runs/b/log.jsonl", "a") as f:  # a run killed after logging past its checkpoint
+        f.write(json.dumps({"step": 4, "loss": 0.0, "ms_per_step": 1.0}) + "\n")
     resumed = train.main(TRAIN_SMALL + ["--steps", "6", "--name", "b", "--resume"])
     assert [r["loss"] for r in resumed] == [r["loss"] for r in full]
+    logged = [json.loads(line) for line in open("runs/b/log.jsonl")]
+    assert [r["step"] for r in logged] == list(range(1, 7))  # what the checkpoint had, then on
+    assert [r["loss"] for r in logged] == [r["loss"] for r in full]
     a, b = _params("runs/a/ckpt.pt"), _params("runs/b/ckpt.pt")
     assert all(torch.equal(a[k], b[k]) for k in a)
 

@@ -508,7 +508,13 @@ def main(argv=None):
     model.train()
     local = args.batch_size // world
     bar = tqdm(total=args.steps, initial=step, desc=f"train {args.name}", disable=rank > 0)
-    log_file = open(os.path.join(run_dir, "log.jsonl"), "a")
+    log_path = os.path.join(run_dir, "log.jsonl")
+    if rank == 0 and os.path.exists(log_path):  # a killed run logged past its checkpoint
+        with open(log_path) as f:
+            kept = [line for line in f if line.strip() and json.loads(line)["step"] <= step]
+        with open(log_path, "w") as f:
+            f.writelines(kept)
+    log_file = open(log_path, "a")
     t_last, logged = time.time(), step
     stop_at = min(args.steps, step + args.stop_after) if args.stop_after else args.steps
     while step < stop_at:
