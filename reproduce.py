@@ -306,7 +306,8 @@ def agreement(task, seed, windows=60, runs_dir="runs", suffix="",
                          for (v, ref), sc in scores.items()}}
     rng = np.random.default_rng(0)
     idx = rng.integers(len(starts), size=(10_000, len(starts)))  # windows, resampled
-    for v in ("videoclean", "full") if "naive" in variants else ():
+    against_naive = [v for v in ("videoclean", "full") if v in variants and "naive" in variants]
+    for v in against_naive:  # a partial ladder (--variants) compares what it has
         for ref in ("rgb", "truth"):
             for h, name in ((slice(None), "all"), (slice(-1, None), "longest")):
                 base = scores["naive", ref]["mse"][:, h].mean(1)
