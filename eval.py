@@ -191,6 +191,15 @@ def contact_record(t: int, info: dict, prev_obs: dict, obs: dict, phi_pred=None,
             "phi_pred": phi_pred, "bias": bias}
 
 
+def ending(env, action: np.ndarray) -> dict:
+    """How a trial ended, which its success hides: the hidden answer, the peak pad force, the
+    last grip command, and where the TCP and the held object are (a box held over the right bin
+    and never let go; one grip for every mass)."""
+    return {**env.hidden(), "peak_force_n": round(float(env.peak_force), 2),
+            "last_grip": round(float(action[6]), 2), "tcp": np.round(env.tcp(), 3).tolist(),
+            "obj": np.round(env.data.body(env.task.held_body).xpos, 3).tolist()}
+
+
 def random_policy(seed: int):
     rng = np.random.default_rng(seed)
     return lambda obs: rng.uniform(-1, 1, 7).astype(np.float32)
@@ -239,7 +248,10 @@ def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execu
 
     `parallel` environments run in lockstep; at each control step every model trial that must
     replan joins one batched model call. A finished trial's environment takes the next seed.
-    Per-trial outcomes do not depend on `parallel` (tested).
+    Each trial keeps its own seed and noise whatever `parallel` is, and the test's outcomes
+    match one trial at a time; but a batched call can round differently from a batch of one,
+    which moved the peak force of 2 of 8 trained `lift` trials by up to 0.05 N (successes
+    unchanged). `parallel=1` is the exact one-at-a-time result.
     """
     import cv2
 
@@ -283,7 +295,8 @@ def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execu
                     writer = cv2.VideoWriter(video_path, cv2.VideoWriter_fourcc(*"mp4v"),
                                              envs.CONTROL_HZ, frame.shape[1::-1])
                 writer.write(frame)
-            obs, _, terminated, truncated, info = trial["env"].step(act.act())
+            action = act.act()
+            obs, _, terminated, truncated, info = trial["env"].step(action)
             trial["t"] += 1
             if trial["i"] == 0 and video_path:
                 phi_pred = wam.phi_pred[since] if wam and wam.phi_pred is not None else None
@@ -292,7 +305,8 @@ def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execu
             trial["obs"] = obs
             if terminated or truncated:
                 results[trial["i"]] = {"seed": seed_base + trial["i"],
-                                       "success": bool(info["success"]), "steps": trial["t"]}
+                                       "success": bool(info["success"]), "steps": trial["t"],
+                                       **ending(trial["env"], action)}
                 bar.update(1)
                 active.remove(trial)
                 if queue:

@@ -210,41 +210,19 @@ def reliance(ckpt_path, pairs, seed=0):
     return {k: float(np.mean(v)) for k, v in moves.items()} | {"samples": len(moves["touch"])}
 
 
-@torch.no_grad()
 def endings(ckpt_path, trials):
-    """How a run's validation trials end, which a success count hides: per trial the hidden
-    answer, success, the peak pad force, the last grip command and where the TCP and the
-    held object (plug or box) are at the end (a box held over the right bin and never let go, a grip that is
-    the same for every mass)."""
-    import envs
-    from eval import VALIDATION_SEED_BASE, WAMPolicy
+    """How a run's validation trials end (`eval.ending`: the hidden answer, peak force, last
+    grip, where the TCP and the held object are), per trial."""
+    from eval import VALIDATION_SEED_BASE, run_trials
     from tactile_wam import load_checkpoint, model_from_checkpoint
 
     torch.set_num_threads(1)
     ckpt = load_checkpoint(ckpt_path)
     model = model_from_checkpoint(ckpt, "raw")
-    task = ckpt["tasks"][0]
-    size = model.cfg.image_size
-    env = envs.make(task, rgb_size=size, tactile_size=size)
-    policy, rows = WAMPolicy(model, env.instruction), []
-    held = "plug" if "plug" in [env.model.body(b).name for b in range(env.model.nbody)] else "obj"
-    for i in range(trials):
-        seed = VALIDATION_SEED_BASE + i
-        obs, info = env.reset(seed=seed)
-        policy.reset(seed)
-        grips, done = [], False
-        while not done:
-            action = policy(obs)
-            obs, _, terminated, truncated, info = env.step(action)
-            grips.append(float(action[6]))
-            done = terminated or truncated
-        rows.append({"seed": seed, **env.hidden(), "success": bool(info["success"]),
-                     "steps": len(grips), "peak_force_n": round(float(env.peak_force), 2),
-                     "last_grip": round(grips[-1], 2),
-                     "tcp": np.round(env.tcp(), 3).tolist(),
-                     "obj": np.round(env.data.body(held).xpos, 3).tolist()})
-    env.close()
-    return rows
+    # One trial at a time: a batched call can round differently from a batch of one, and a
+    # rounding can move a contact-rich trial's forces (seen on lift).
+    return run_trials(ckpt["tasks"][0], "model", trials, False, model,
+                      size=model.cfg.image_size, seed_base=VALIDATION_SEED_BASE, parallel=1)
 
 
 # ----------------------------------------------------------------------------- agreement

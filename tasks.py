@@ -67,6 +67,7 @@ class Task:
     always_dim = False
     needs_touch = True  # False: a control task that the camera alone can solve
     hidden_keys = ()  # entries of the sampled episode that the expert's labels depend on
+    held_body = ""  # the body the hand holds or goes for
 
     def hidden(self, state):
         """{name: float, or int for a category} of the episode's hidden variables."""
@@ -112,6 +113,7 @@ class InsertTask(Task):
     socket_range_m = 0.03
     hover_m = 0.012  # the tip waits this far above the socket until it is aligned
     hidden_keys = ("offset", "tilt")
+    held_body = "plug"
 
     def __init__(self, name, instruction, plug, tip_z, slots, clearance_m, offset_max_m=0.008,
                  tilt_max_rad=0.1, yaw_max_rad=0.0, polarised=False, max_steps=40):
@@ -187,6 +189,7 @@ class PickTask(Task):
     release."""
     obj_half = (0.012, 0.015, 0.03)  # narrower than a pad, so the imprint has edges
     obj_rgba = "0.8 0.75 0.2 1"
+    held_body = "obj"
     lift_z_m = 0.1  # TCP height of the lift
     place_z_m = 0.065  # TCP height when releasing over a bin
     hover_m = 0.05  # approach height of the TCP above the grasp height
