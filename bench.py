@@ -72,6 +72,8 @@ def tiny_setup(variant: str, batch_size: int):
         batch["video_latents"] = model.encode(batch["video"], cfg.image_size)[0]
         if cfg.parts.tactile:
             batch["tactile_latents"] = model.encode(batch["tactile"], cfg.tactile_size)[0]
+        if cfg.parts.tactile and hasattr(model, "touch_targets"):  # older commits lack it
+            batch.update(model.touch_targets(batch["tactile"], batch["tactile_prev"]))
     return model, batch, model.draw_noise(batch_size, torch.Generator().manual_seed(0))
 
 
@@ -182,6 +184,7 @@ def model_speed(args):
     print(f"matmul 2048^3 on 2 threads: fp32 {fp32 / 1e9:.0f} GFLOP/s, bf16 {bf16 / 1e9:.0f}")
     for variant in ("full", "rgb"):
         base = ms["step", BASELINE, 1, variant]
+        ref = ms.get(("step", REFERENCE, 1, variant))
         for code in codes:
             arm = ("step", code, 1, variant)
             if arm not in ms:
@@ -190,7 +193,8 @@ def model_speed(args):
             rate = first["flops"] / (ms[arm] / 1000)
             print(f"train step {variant:4s} batch {args.batch_size}, 1 thread, {code:7s}: "
                   f"{ms[arm]:6.1f} ms ({1000 / ms[arm]:5.1f} steps/s, x{base / ms[arm]:.2f} vs "
-                  f"{BASELINE}), loss {first['loss']:.7f}, {first['flops'] / 1e9:.2f} GFLOP "
+                  f"{BASELINE}{f', x{ref / ms[arm]:.2f} vs {REFERENCE}' if ref else ''}), "
+                  f"loss {first['loss']:.7f}, {first['flops'] / 1e9:.2f} GFLOP "
                   f"-> {rate / 1e9:.0f} GFLOP/s = {100 * rate / fp32:.0f} % of fp32 peak, "
                   f"{100 * rate / bf16:.0f} % of bf16; peak RSS {first['rss_mb']:.0f} MB")
     two = ms["step", "now", 2, "full"]

@@ -253,6 +253,17 @@ def gel_image(depth, shear_px, height, width):
     uint8. The smoothed height map gives normals that colour lights shade; markers are dark
     dots displaced by the shear where the gel touches.
     """
+    if not depth.any():  # no contact: the shear moves no marker, the image is the resting gel
+        return _resting_gel(height, width).copy()
+    return _gel_pixels(depth, shear_px, height, width)
+
+
+@functools.lru_cache(maxsize=8)
+def _resting_gel(height, width):
+    return _gel_pixels(np.zeros((TAXELS, TAXELS)), np.zeros(2), height, width)
+
+
+def _gel_pixels(depth, shear_px, height, width):
     h = cv2.resize(depth.astype(np.float32) / DEPTH_REF_M, (width, height),
                    interpolation=cv2.INTER_LINEAR)
     sigma = 0.03 * width
@@ -403,7 +414,8 @@ class TactileEnv(gymnasium.Env):
         m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR
         fl, fr = d.actuator("finger_left").ctrl, d.actuator("finger_right").ctrl
         for _ in range(n):
-            fl[0] += np.clip(self._finger_goal - fl[0], -FINGER_RATE_M, FINGER_RATE_M)
+            # min/max: np.clip on a scalar costs 4 us, a sixth of the substep's physics
+            fl[0] += min(max(self._finger_goal - fl[0], -FINGER_RATE_M), FINGER_RATE_M)
             fr[0] = fl[0]
             mujoco.mj_step(m, d)
         m.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_SENSOR)

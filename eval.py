@@ -72,7 +72,8 @@ class WAMPolicy:
     """
 
     def __init__(self, model, instruction: str, execute: int | None = None,
-                 steps: int | None = None, use_cache: bool = True, decode: bool = False):
+                 steps: int | None = None, use_cache: bool = True, decode: bool = False,
+                 noise_scale: float = 1.0):
         cfg = model.cfg
         self.model, self.cfg = model, cfg
         self.k = cfg.actions_per_block
@@ -83,6 +84,7 @@ class WAMPolicy:
         self.stride = max(1, cfg.actions_per_block // cfg.frames_per_block)
         self.span = self.stride * cfg.frames_per_block  # control steps per block
         self.steps, self.use_cache, self.decode = steps, use_cache, decode
+        self.noise_scale = noise_scale  # times the initial noise; 0 integrates from the mean
         self.text = tokenize([instruction], cfg.text_len)
 
     def reset(self, seed: int):
@@ -168,7 +170,7 @@ def plan_together(policies: list):
         model = first.model
         ctx = {k: torch.cat([c[k] for _, c in members]) for k in members[0][1]}
         noise = [model.draw_sample_noise(1, p.generator) for p, _ in members]
-        noise = {k: torch.cat([n[k] for n in noise]) for k in noise[0]}
+        noise = {k: first.noise_scale * torch.cat([n[k] for n in noise]) for k in noise[0]}
         out = model.sample(ctx, block, steps=first.steps, use_cache=first.use_cache, noise=noise)
         for row, (policy, c) in enumerate(members):
             policy.take(out, row, c)
@@ -243,7 +245,7 @@ class StepPolicy:
 
 def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execute=None,
                steps=None, video_path=None, size=(32, 64), seed_base=EVAL_SEED_BASE,
-               parallel: int = 10) -> list:
+               parallel: int = 10, noise_scale: float = 1.0) -> list:
     """Run `trials` episodes on seeds seed_base + i; returns per-trial outcome dicts.
 
     `parallel` environments run in lockstep; at each control step every model trial that must
@@ -268,7 +270,7 @@ def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execu
         i = queue.pop(0)
         obs, info = env.reset(seed=seed_base + i)
         if policy == "model":
-            act = WAMPolicy(model, instruction, execute, steps)
+            act = WAMPolicy(model, instruction, execute, steps, noise_scale=noise_scale)
             act.reset(seed_base + i)
             act.decode = video_path is not None and i == 0
         else:
@@ -334,6 +336,9 @@ def main(argv=None):
     p.add_argument("--execute", type=int,
                    help="actions executed per chunk before replanning (default: the preset's)")
     p.add_argument("--steps", type=int, help="Euler steps per block (default: the preset's)")
+    p.add_argument("--noise-scale", type=float, default=1.0,
+                   help="times the sampler's initial noise (0: deterministic); 1 won on the "
+                        "validation seeds (README)")
     p.add_argument("--weights", default="raw", choices=["raw", "ema"],
                    help="raw weights or their EMA; raw won on the validation seeds (README)")
     p.add_argument("--out", help="JSON path (default: beside the checkpoint, or runs/)")
@@ -371,11 +376,13 @@ def main(argv=None):
         print(f"checkpoint {ckpt_path} (step {ckpt['step']}, variant {model.cfg.variant}, "
               f"{args.weights} weights)")
     suffix = (f"{args.task}-{name}{'-dim' if args.dim else ''}"
-              f"{f'-x{args.execute}' if args.execute else ''}{'-val' if args.validation else ''}")
+              f"{f'-x{args.execute}' if args.execute else ''}"
+              f"{f'-noise{args.noise_scale:g}' if args.noise_scale != 1 else ''}"
+              f"{'-val' if args.validation else ''}")
     video = None if args.no_video else os.path.join(out_dir, f"rollout-{suffix}.mp4")
     os.makedirs(out_dir, exist_ok=True)
     results = run_trials(args.task, args.policy, args.trials, args.dim, model, args.execute,
-                         args.steps, video, size, seed_base, args.parallel)
+                         args.steps, video, size, seed_base, args.parallel, args.noise_scale)
     k, n = sum(r["success"] for r in results), len(results)
     lo, hi = wilson(k, n)
     line = f"{args.task}: {k}/{n} ({100 * k / n:.0f}%, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%)"
@@ -385,6 +392,7 @@ def main(argv=None):
         execute = (args.execute or model.cfg.execute) if model else None
         json.dump({"task": args.task, "policy": args.policy, "dim": args.dim, "summary": line,
                    "execute": execute, "validation": args.validation,
+                   "noise_scale": args.noise_scale,
                    "successes": k, "trials": n, "ckpt": args.ckpt, "results": results}, f,
                   indent=1)
     print(f"wrote {out}" + (f" and {video}" if video else ""))

@@ -45,6 +45,18 @@ def plan(tasks, variants, seeds):
             if v in variants]
 
 
+def code_commit() -> str:
+    """The checked-out commit of this folder, '+dirty' with uncommitted changes to tracked
+    files, or 'unknown' outside git: which code a record's run used."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, check=True,
+                              capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(["git", "diff", "--quiet", "HEAD"], cwd=HERE).returncode != 0
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
 def record_path(task, variant, seed, root=RESULTS_DIR):
     return os.path.join(root, "runs", f"{task}-{variant}-s{seed}.json")
 
@@ -95,7 +107,8 @@ def one_run(task, variant, seed, opts):
               "final_loss": rows[-1]["loss"], "train_minutes": round(train_min, 1),
               "eval_seeds": "eval.EVAL_SEED_BASE + i", "eval": evals["eval"],
               "validation": evals["validation"], "reliance": reliance,
-              "execute": "the preset's (tiny: 2)", "weights": "raw", "ckpt": ckpt}
+              "execute": "the preset's (tiny: 2)", "weights": "raw", "ckpt": ckpt,
+              "commit": code_commit()}
     os.makedirs(os.path.dirname(out), exist_ok=True)
     tmp = out + ".tmp"
     with open(tmp, "w") as f:

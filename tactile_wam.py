@@ -177,7 +177,9 @@ def check_batch(cfg: Config, batch: dict) -> int:
     latent = (None, cfg.latent_channels, cfg.latent_frames)
     optional = {"video_latents": (latent + cfg.latent_hw(cfg.image_size), torch.float32, None),
                 "tactile_latents": (latent + cfg.latent_hw(cfg.tactile_size), torch.float32, None),
-                "frame_valid": ((None, cfg.frames), torch.bool, None)}
+                "frame_valid": ((None, cfg.frames), torch.bool, None),
+                "tactile_proxy": ((None, cfg.blocks, cfg.frames_per_block, 6), torch.float32, None),
+                "touch_bias": ((None, cfg.blocks), torch.float32, None)}
     spec.update({k: v for k, v in optional.items() if k in batch})
     size = None
     for key, (shape, dtype, bounds) in spec.items():
@@ -352,8 +354,11 @@ class CausalVAE(nn.Module):
         return F.mse_loss(rec, x) + F.l1_loss(rec, x)
 
     def freeze(self) -> "CausalVAE":
-        """Eval mode and no gradient into the weights; gradients still reach the inputs."""
-        self.eval().requires_grad_(False)
+        """Eval mode and no gradient into the weights; gradients still reach the inputs.
+
+        The weights go channels-last, which makes the CPU's 3-D convolutions about 1.3x faster
+        with the same results (the convolutions' outputs follow the weights' layout)."""
+        self.eval().requires_grad_(False).to(memory_format=torch.channels_last_3d)
         for p in self.parameters():
             p.grad = None  # stale pretraining gradients must not reach a global grad norm
         return self
@@ -791,6 +796,15 @@ class TactileWAM(nn.Module):
         return proxy.touch_bias(f_obs, cfg.bias_alpha, cfg.bias_theta, cfg.bias_temperature,
                                 cfg.bias_max)
 
+    @torch.no_grad()
+    def touch_targets(self, tactile: torch.Tensor, tactile_prev: torch.Tensor) -> dict:
+        """What the loss reads from observed touch alone, uint8 frames (B, T, 3, Ht, Wt) and
+        (B, 3, Ht, Wt) -> tactile_proxy F* of every transition (Eq. S9), (B, C, 4 L, 6), and
+        touch_bias b_c (B, C). They depend on the data only, so train.py computes them once."""
+        unit, c = to_unit(tactile.to(self.device), self.cfg.tactile_size), self.cfg.blocks
+        return {"tactile_proxy": proxy.transition_proxy(unit, c),
+                "touch_bias": self.block_bias(unit, tactile_prev, c)}
+
     def attention_mask(self, layout, mask, bias=None):
         """The additive mask (1, 1, N, N) of `layout`, plus the touch bias when the variant has
         it (B, 1, N, N)."""
@@ -842,7 +856,8 @@ class TactileWAM(nn.Module):
         Optional: frame_valid bool (B, T), False for frames past the episode's end (repeats of
         its last frame): video and tactile latents that hold one, and proxy transitions into
         one, are left out of the losses. video_latents / tactile_latents (B, z, 1 + C L, h, w)
-        are the frozen VAE's encodings of the frames, precomputed once to skip the encoder.
+        are the frozen VAE's encodings of the frames, and tactile_proxy / touch_bias what
+        touch_targets() reads from the observed touch: all precomputed once per window.
         noise: the draws from draw_noise() (default: drawn here from `generator`).
         Returns (loss, logs) with float logs loss, video, tactile, action, proxy (unweighted
         SmoothL1) and {video, tactile, action, proxy}/block{c} for c = 1..C.
@@ -877,15 +892,16 @@ class TactileWAM(nn.Module):
         bias = None
         if parts.tactile:
             eps_t = noise["tactile"].to(dev)
-            tac_unit = to_unit(batch["tactile"].to(dev), cfg.tactile_size)
             zt = batch.get("tactile_latents")
             if zt is None:
-                with torch.no_grad():
-                    zt = self.vae.encode(vae_input(tac_unit))
+                zt, _ = self.encode(batch["tactile"], cfg.tactile_size)
             zt = zt.to(dev)
             inputs.update(clean_tactile=zt[:, :, :last_clean],
                           tactile=interpolate(zt[:, :, 1:], eps_t, s_lat))
-            bias = self.block_bias(tac_unit, batch["tactile_prev"], c)
+            touch = {k: batch[k].to(dev) for k in ("tactile_proxy", "touch_bias") if k in batch}
+            if len(touch) < 2:
+                touch = self.touch_targets(batch["tactile"], batch["tactile_prev"])
+            bias = touch["touch_bias"]
         t_tok = layout.levels(sigma * cfg.train_levels)  # (B, N)
         mask = self.attention_mask(layout, self.mask, bias)
         v = self.denoise(layout, inputs, t_tok, self.text_context(batch["text_tokens"].to(dev)),
@@ -907,7 +923,7 @@ class TactileWAM(nn.Module):
                 f_hat = self.predicted_proxy(zt, x0_hat)
                 # Transition k (frame k - 1 -> k) is valid when frame k is (B, C, n).
                 valid = frame_valid[:, 1:].unflatten(1, (c, -1))
-                f_star = proxy.transition_proxy(tac_unit, c)
+                f_star = touch["tactile_proxy"]
                 l_proxy = proxy.proxy_loss(f_hat, f_star, weight=1.0, valid=valid)
             for i in range(c):
                 logs[f"proxy/block{i + 1}"] = proxy.proxy_loss(

@@ -595,6 +595,7 @@ def test_proxy_anchor_of_block_two(anchor, independent):
 # Losses of one fixed batch and noise, computed by commit d0995ee, before the speed work of
 # issue 9 (slices for index masks, precomputed RoPE and mask, cached text keys, the streamed
 # proxy decode). They matched bit for bit; rel 1e-6 leaves room for another CPU's kernels.
+# The proxy, decoded by channels-last convolutions since, sums in another order: rel 1e-5.
 D0995EE_LOSSES = {
     "full": dict(loss=49.88941192626953, video=3.3602890968322754, tactile=20.86542510986328,
                  action=25.66368865966797, proxy=0.00017360533820465207),
@@ -610,7 +611,25 @@ def test_the_loss_of_a_fixed_batch_is_the_baselines(variant):
     model = _perturb(TactileWAM(cfg))
     loss, logs = model.loss(example_batch(cfg), noise=_fixed_noise(model))
     got = {"loss": loss.item(), **{k: logs[k] for k in ("video", "tactile", "action", "proxy")}}
-    assert got == pytest.approx(D0995EE_LOSSES[variant], rel=1e-6, abs=1e-12)
+    want = D0995EE_LOSSES[variant]
+    assert got["proxy"] == pytest.approx(want["proxy"], rel=1e-5, abs=1e-12)
+    assert {k: got[k] for k in want if k != "proxy"} == pytest.approx(
+        {k: want[k] for k in want if k != "proxy"}, rel=1e-6)
+
+
+def test_precomputed_touch_targets_give_the_same_loss():
+    # train.py computes them once per window in chunks of 64; the loss recomputes them per batch.
+    cfg = Config.preset("tiny")
+    model = _perturb(TactileWAM(cfg))
+    batch, noise = example_batch(cfg, 4, seed=1), _fixed_noise(model, batch_size=4)
+    whole = model.touch_targets(batch["tactile"], batch["tactile_prev"])
+    halves = [model.touch_targets(batch["tactile"][i:i + 2], batch["tactile_prev"][i:i + 2])
+              for i in (0, 2)]
+    for key, value in whole.items():
+        assert torch.equal(value, torch.cat([h[key] for h in halves]))
+    _, logs = model.loss(batch, noise=noise)
+    _, logs_pre = model.loss({**batch, **whole}, noise=noise)
+    assert logs_pre == logs
 
 
 def test_streamed_proxy_decode_equals_decoding_each_block():

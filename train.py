@@ -100,7 +100,7 @@ class Windows:
         self.index = [(e, t) for e, ep in enumerate(episodes) for t in range(len(ep["action"]))]
         self.stats = {k: torch.as_tensor(v) for k, v in stats.items()}
         self.texts = tokenize([str(ep["instruction"]) for ep in episodes], text_len)
-        self.latents = None
+        self.precomputed = None
 
     def __len__(self):
         return len(self.index)
@@ -136,22 +136,26 @@ class Windows:
         out["state"] = normalize(out["state"], s["state_q01"], s["state_q99"])
         out["action"] = normalize(out["action"], s["action_q01"], s["action_q99"]) \
             * out["action_mask"]
-        if self.latents is not None:
+        if self.precomputed is not None:
             idx = torch.as_tensor(indices)
-            out.update({k: v[idx] for k, v in self.latents.items()})
+            out.update({k: v[idx] for k, v in self.precomputed.items()})
         return out
 
     @torch.no_grad()
     def encode_all(self, model: TactileWAM, chunk: int = 64):
-        """Latents of every window from the frozen VAE, computed once instead of every step."""
-        cfg, lat = model.cfg, {"video_latents": [], "tactile_latents": []}
+        """What every step would recompute from a window's frames alone, computed once: the
+        frozen VAE's latents and the observed touch's proxy and bias (touch_targets)."""
+        cfg, parts = model.cfg, {}
         for lo in tqdm(range(0, len(self), chunk), desc="encode windows", leave=False,
                        disable=dist.is_initialized() and dist.get_rank() > 0):
             b = self.batch(range(lo, min(lo + chunk, len(self))))
-            lat["video_latents"].append(model.encode(b["video"], cfg.image_size)[0].cpu())
+            got = {"video_latents": model.encode(b["video"], cfg.image_size)[0]}
             if cfg.parts.tactile:
-                lat["tactile_latents"].append(model.encode(b["tactile"], cfg.tactile_size)[0].cpu())
-        self.latents = {k: torch.cat(v) for k, v in lat.items() if v}
+                got["tactile_latents"] = model.encode(b["tactile"], cfg.tactile_size)[0]
+                got.update(model.touch_targets(b["tactile"], b["tactile_prev"]))
+            for k, v in got.items():
+                parts.setdefault(k, []).append(v.cpu())
+        self.precomputed = {k: torch.cat(v) for k, v in parts.items()}
 
 
 def fit_normalization(episodes: list) -> dict:
@@ -467,7 +471,9 @@ def main(argv=None):
 
         for block in model.blocks:  # ZeRO-2-like: keep parameters gathered after forward
             fully_shard(block, reshard_after_forward=False)
-        fully_shard(model, reshard_after_forward=False)
+        # The frozen VAE stays whole on every rank: it has no optimiser state to shard, and
+        # FSDP cannot shard its channels-last (non-contiguous) weights.
+        fully_shard(model, reshard_after_forward=False, ignored_params=set(model.vae.parameters()))
     elif world > 1:
         train_model = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if on_cuda else None)
