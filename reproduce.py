@@ -238,6 +238,62 @@ def endings(ckpt_path, trials):
                       size=model.cfg.image_size, seed_base=VALIDATION_SEED_BASE, parallel=1)
 
 
+ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "grip")
+OFFLINE_SEED = 4242  # collection seed of the held-out demos (train.py's default is 42)
+
+
+@torch.no_grad()
+def offline(ckpt_path, episodes, draws=4):
+    """Teacher-forced action fit on held-out demos: does the model predict the expert's labels
+    where it is given the expert's own observations? Every window of `episodes` noise-injected
+    expert demos (collected with OFFLINE_SEED), every block's context as the policy builds it,
+    the mean of `draws` sampled chunks, its executed actions against the labels, per used dim:
+      r2         R^2 of the actions (1 is perfect, 0 the labels' mean);
+      r2_change  R^2 of the change from the previous step's label, which the state all but
+                 shows (the grip, say): the part of the decision that persistence does not make.
+    A touch model that uses touch should beat rgb on the dims that touch decides; if it does
+    here and not in closed loop, the gap is compounding error, not learning."""
+    import train
+    from tactile_wam import load_checkpoint, model_from_checkpoint
+
+    torch.set_num_threads(1)
+    ckpt = load_checkpoint(ckpt_path)
+    model = model_from_checkpoint(ckpt, "raw")
+    cfg, task = model.cfg, ckpt["tasks"][0]
+    data = train.Windows(train.demos(task, episodes, OFFLINE_SEED, cfg.image_size), cfg,
+                         ckpt["normalization"], cfg.text_len)
+    g, n, apb = torch.Generator().manual_seed(0), cfg.frames_per_block, cfg.actions_per_block
+    rows = {"pred": [], "label": [], "prev": [], "valid": [], "has_prev": []}
+    for lo in range(0, len(data), 64):
+        b = data.batch(range(lo, min(lo + 64, len(data))))
+        for block in range(1, cfg.blocks + 1):
+            past = 1 + (block - 1) * n
+            obs = {"video": b["video"][:, :past], "tactile": b["tactile"][:, :past],
+                   "tactile_prev": b["tactile_prev"], "state": b["state"][:, block - 1],
+                   "text_tokens": b["text_tokens"]}
+            chunk = torch.stack([model.sample(obs, block, generator=g)["action_normalized"]
+                                 for _ in range(draws)]).mean(0)
+            j = torch.arange(cfg.execute) + (block - 1) * apb  # executed actions' indices
+            rows["pred"].append(chunk[:, :cfg.execute])
+            rows["label"].append(b["action"][:, j])
+            rows["prev"].append(b["action"][:, (j - 1).clamp(min=0)])
+            rows["valid"].append(b["action_mask"][:, j])
+            rows["has_prev"].append(b["action_mask"][:, (j - 1).clamp(min=0)] & (j > 0)[:, None])
+    r = {k: torch.cat(v).flatten(0, 1).double() for k, v in rows.items()}
+    fit = {"r2": {}, "r2_change": {}}
+    for d, name in enumerate(ACTION_NAMES):
+        for key, ok, base in (("r2", r["valid"][:, d] > 0, 0.0),
+                              ("r2_change", (r["valid"][:, d] * r["has_prev"][:, d]) > 0,
+                               r["prev"][:, d])):
+            base = base[ok] if torch.is_tensor(base) else base
+            y, p = r["label"][ok, d] - base, r["pred"][ok, d] - base
+            spread = (y - y.mean()).square().sum()
+            if ok.sum() > 1 and spread > 0:  # else a dim the task does not use, or constant
+                fit[key][name] = round(1 - float((p - y).square().sum() / spread), 4)
+    return {"task": task, "variant": cfg.variant, "ckpt": ckpt_path, "windows": len(data),
+            "episodes": episodes, "draws": draws, **fit}
+
+
 # ----------------------------------------------------------------------------- agreement
 def ssim(a, b, k=7, c1=0.01**2, c2=0.03**2):
     """Mean SSIM of images in [0, 1], (..., H, W, 3), over k x k uniform windows per channel."""
@@ -521,7 +577,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("command", nargs="?", default="sweep",
                    choices=("sweep", "report", "reliance", "misalignment", "agreement",
-                            "endings"))
+                            "endings", "offline"))
     p.add_argument("--tasks", help="comma-separated (default: every needs_touch task, then the "
                    "control task)")
     p.add_argument("--variants", default=",".join(VARIANT_ORDER),
@@ -539,8 +595,9 @@ def main(argv=None):
     p.add_argument("--results", default=RESULTS_DIR)
     p.add_argument("--report-to", default="RESULTS.md")
     p.add_argument("--small", action="store_true", help="a task, two variants, a few steps")
-    p.add_argument("--ckpt", help="reliance, endings: the checkpoint")
-    p.add_argument("--out", help="reliance, endings: the JSON to write")
+    p.add_argument("--ckpt", help="reliance, endings, offline: the checkpoint")
+    p.add_argument("--out", help="reliance, endings, offline: the JSON to write")
+    p.add_argument("--episodes", type=int, default=30, help="offline: held-out demos")
     opts = p.parse_args(argv)
     opts.train_args, opts.demo_episodes = [], 200
     if opts.small:
@@ -562,6 +619,13 @@ def main(argv=None):
         if opts.out:
             with open(opts.out, "w") as f:
                 json.dump(rows, f, indent=1)
+    elif opts.command == "offline":
+        res = offline(opts.ckpt, opts.episodes)
+        if opts.out:
+            os.makedirs(os.path.dirname(opts.out) or ".", exist_ok=True)
+            with open(opts.out, "w") as f:
+                json.dump(res, f, indent=1)
+        print(json.dumps(res))
     elif opts.command == "misalignment":
         import envs
 

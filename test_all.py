@@ -1486,6 +1486,13 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
     z, _ = model.encode(frame.permute(2, 0, 1)[None, None], model.cfg.tactile_size)
     assert latents["touch latent"].shape == (3, 2, z.numel())
     np.testing.assert_allclose(latents["touch latent"][0, 1], z.flatten(), rtol=1e-5, atol=1e-6)
+    fit = reproduce.offline(ckpt, episodes=2, draws=1)  # every window of 2 held-out demos
+    import train
+
+    held_out = train.demos("peg", 2, reproduce.OFFLINE_SEED, model.cfg.image_size)
+    assert fit["windows"] == sum(len(ep["action"]) for ep in held_out)
+    assert fit["r2"] and set(fit["r2"]) <= set(reproduce.ACTION_NAMES)
+    assert all(r <= 1 for r in fit["r2"].values())
 
 
 def test_reproduce_plan_puts_whole_ladders_first():
