@@ -78,7 +78,7 @@ def one_run(task, variant, seed, opts):
     run_dir = os.path.join("runs", name)
     os.makedirs(run_dir, exist_ok=True)
     log = os.path.join(run_dir, "reproduce.log")
-    py = sys.executable
+    py, commit = sys.executable, code_commit()  # the code as the run starts
     run([py, os.path.join(HERE, "train.py"), "--tiny", "--tasks", task, "--variant", variant,
          "--seed", str(seed), "--name", name, "--threads", "1", "--resume", *opts.train_args],
         log)
@@ -108,7 +108,7 @@ def one_run(task, variant, seed, opts):
               "eval_seeds": "eval.EVAL_SEED_BASE + i", "eval": evals["eval"],
               "validation": evals["validation"], "reliance": reliance,
               "execute": "the preset's (tiny: 2)", "weights": "raw", "ckpt": ckpt,
-              "commit": code_commit()}
+              "commit": commit}
     os.makedirs(os.path.dirname(out), exist_ok=True)
     tmp = out + ".tmp"
     with open(tmp, "w") as f:
