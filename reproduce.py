@@ -294,6 +294,45 @@ def offline(ckpt_path, episodes, draws=4):
             "episodes": episodes, "draws": draws, **fit}
 
 
+GROUP_NAMES = ("video", "tactile history", "future tactile", "action", "state")
+
+
+@torch.no_grad()
+def attention_mass(ckpt_path, episodes, windows=640):
+    """Where the action queries look: per layer, the mean share of their self-attention weight
+    (softmax of the scores plus the mask and bias, over all heads) on each key group, over the
+    first `windows` training-style windows of the held-out demos that `offline` uses."""
+    import attention as attn
+    import train
+    from tactile_wam import load_checkpoint, model_from_checkpoint
+
+    torch.set_num_threads(1)
+    ckpt = load_checkpoint(ckpt_path)
+    model = model_from_checkpoint(ckpt, "raw")
+    cfg, task, layout = model.cfg, ckpt["tasks"][0], model.layout
+    data = train.Windows(train.demos(task, episodes, OFFLINE_SEED, cfg.image_size), cfg,
+                         ckpt["normalization"], cfg.text_len)
+    queries, shares, attend = layout.group == attn.ACTION, [], attn.attend
+
+    def spy(q, k, v, mask, backend="sdpa"):  # the loss's full-sequence self-attention
+        w = torch.softmax(q @ k.transpose(-1, -2) / q.shape[-1] ** 0.5 + mask, dim=-1)
+        w = w[:, :, queries]  # (B, H, actions, N)
+        shares.append(torch.stack([w[..., layout.group == g].sum(-1).mean()
+                                   for g in range(len(GROUP_NAMES))]))
+        return attend(q, k, v, mask, backend)
+
+    attn.attend, g, n = spy, torch.Generator().manual_seed(0), min(windows, len(data))
+    try:
+        for lo in range(0, n, 64):
+            model.loss(data.batch(range(lo, min(lo + 64, n))), generator=g)
+    finally:
+        attn.attend = attend
+    per_layer = torch.stack(shares).unflatten(0, (-1, cfg.depth)).mean(0)  # (depth, groups)
+    return {"task": task, "variant": cfg.variant, "ckpt": ckpt_path, "windows": n,
+            "layers": [dict(zip(GROUP_NAMES, (round(x, 4) for x in row.tolist())))
+                       for row in per_layer]}
+
+
 # ----------------------------------------------------------------------------- agreement
 def ssim(a, b, k=7, c1=0.01**2, c2=0.03**2):
     """Mean SSIM of images in [0, 1], (..., H, W, 3), over k x k uniform windows per channel."""
@@ -577,7 +616,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("command", nargs="?", default="sweep",
                    choices=("sweep", "report", "reliance", "misalignment", "agreement",
-                            "endings", "offline"))
+                            "endings", "offline", "attention"))
     p.add_argument("--tasks", help="comma-separated (default: every needs_touch task, then the "
                    "control task)")
     p.add_argument("--variants", default=",".join(VARIANT_ORDER),
@@ -595,9 +634,9 @@ def main(argv=None):
     p.add_argument("--results", default=RESULTS_DIR)
     p.add_argument("--report-to", default="RESULTS.md")
     p.add_argument("--small", action="store_true", help="a task, two variants, a few steps")
-    p.add_argument("--ckpt", help="reliance, endings, offline: the checkpoint")
-    p.add_argument("--out", help="reliance, endings, offline: the JSON to write")
-    p.add_argument("--episodes", type=int, default=30, help="offline: held-out demos")
+    p.add_argument("--ckpt", help="reliance, endings, offline, attention: the checkpoint")
+    p.add_argument("--out", help="reliance, endings, offline, attention: the JSON to write")
+    p.add_argument("--episodes", type=int, default=30, help="offline, attention: held-out demos")
     opts = p.parse_args(argv)
     opts.train_args, opts.demo_episodes = [], 200
     if opts.small:
@@ -619,8 +658,8 @@ def main(argv=None):
         if opts.out:
             with open(opts.out, "w") as f:
                 json.dump(rows, f, indent=1)
-    elif opts.command == "offline":
-        res = offline(opts.ckpt, opts.episodes)
+    elif opts.command in ("offline", "attention"):
+        res = (offline if opts.command == "offline" else attention_mass)(opts.ckpt, opts.episodes)
         if opts.out:
             os.makedirs(os.path.dirname(opts.out) or ".", exist_ok=True)
             with open(opts.out, "w") as f:

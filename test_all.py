@@ -1493,6 +1493,9 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
     assert fit["windows"] == sum(len(ep["action"]) for ep in held_out)
     assert fit["r2"] and set(fit["r2"]) <= set(reproduce.ACTION_NAMES)
     assert all(r <= 1 for r in fit["r2"].values())
+    looks = reproduce.attention_mass(ckpt, episodes=2, windows=8)["layers"]
+    assert len(looks) == model.cfg.depth  # each layer's shares are a whole softmax row's
+    assert all(abs(sum(row.values()) - 1) < 1e-4 and row["state"] > 0 for row in looks)
 
 
 def test_reproduce_plan_puts_whole_ladders_first():
