@@ -81,6 +81,8 @@ class Config:
     proxy_anchor: str = "observed"  # Eq. S9's I_{u_c}: decoded from observed latents, or
     #                                 "predicted" (decoded from block c - 1's prediction)
     # variant and numerics
+    state_in_actions: bool = False  # tried, not the paper: each action token also adds its
+    #                                  block's state through a zero-initialised Linear (README)
     variant: str = "full"
     attention: str = "sdpa"  # or "flex" (CUDA)
     grad_checkpoint: bool = False
@@ -636,6 +638,8 @@ class TactileWAM(nn.Module):
         # Frozen stand-ins for the Wan VAE and UMT5.
         self.vae = CausalVAE(z, cfg.spatial_factor, cfg.vae_width)
         self.text_encoder = TextStandIn(cfg.text_dim)
+        if cfg.state_in_actions:
+            self.action_state = nn.Linear(cfg.action_dim, d)
         for name in ("action", "state"):  # 1st / 99th percentiles, set from the data
             self.register_buffer(f"{name}_q01", torch.full((cfg.action_dim,), -1.0))
             self.register_buffer(f"{name}_q99", torch.ones(cfg.action_dim))
@@ -670,6 +674,8 @@ class TactileWAM(nn.Module):
         nn.init.zeros_(self.time_projection[1].weight)
         # Output layers start at zero, so the first prediction is v = 0.
         outputs = [self.head.head, self.action_head[2]]
+        if self.cfg.state_in_actions:  # starts as the paper's model
+            outputs.append(self.action_state)
         if self.cfg.parts.tactile:
             outputs.append(self.tactile_head)
         for m in outputs:
@@ -735,6 +741,9 @@ class TactileWAM(nn.Module):
             first = layout.span(group, clean).start
             if key == "action":
                 tokens = self.embed_action(inputs[key], t[:, layout.span(attn.ACTION, False)])
+                if self.cfg.state_in_actions:  # (B, C', D_a) -> each block's actions
+                    state = self.action_state(inputs["state"])
+                    tokens = tokens + state.repeat_interleave(self.cfg.actions_per_block, dim=1)
             elif key == "state":
                 tokens = self.state_embedding(inputs[key])
             elif group == attn.VIDEO:

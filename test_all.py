@@ -485,9 +485,10 @@ def test_earlier_blocks_do_not_see_the_last_block():
     assert a[f"video/block{cfg.blocks}"] != b[f"video/block{cfg.blocks}"]
 
 
-def test_cached_sampling_equals_recomputing_the_past():
+@pytest.mark.parametrize("state_in_actions", [False, True])
+def test_cached_sampling_equals_recomputing_the_past(state_in_actions):
     torch.manual_seed(3)
-    cfg = Config.preset("tiny")
+    cfg = Config.preset("tiny", state_in_actions=state_in_actions)
     model = TactileWAM(cfg)
     _train_a_little(model)
     model.eval()
@@ -653,8 +654,9 @@ def test_streamed_proxy_decode_equals_decoding_each_block():
     torch.testing.assert_close(grad, grad_ref, rtol=1e-4, atol=1e-7)
 
 
-def test_sample_velocity_equals_the_training_forward():
-    cfg = Config.preset("tiny")
+@pytest.mark.parametrize("state_in_actions", [False, True])
+def test_sample_velocity_equals_the_training_forward(state_in_actions):
+    cfg = Config.preset("tiny", state_in_actions=state_in_actions)
     model = _perturb(TactileWAM(cfg)).eval()
     batch = example_batch(cfg)
     noise = _fixed_noise(model)
