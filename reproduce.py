@@ -242,6 +242,19 @@ ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "grip")
 OFFLINE_SEED = 4242  # collection seed of the held-out demos (train.py's default is 42)
 
 
+def held_out_windows(ckpt_path, episodes):
+    """(model with raw weights, its task, train.Windows of `episodes` expert demos collected
+    with OFFLINE_SEED, normalised as the run's training data) for the offline diagnostics."""
+    import train
+    from tactile_wam import load_checkpoint, model_from_checkpoint
+
+    torch.set_num_threads(1)
+    ckpt = load_checkpoint(ckpt_path)
+    model, task = model_from_checkpoint(ckpt, "raw"), ckpt["tasks"][0]
+    demos = train.demos(task, episodes, OFFLINE_SEED, model.cfg.image_size)
+    return model, task, train.Windows(demos, model.cfg, ckpt["normalization"], model.cfg.text_len)
+
+
 @torch.no_grad()
 def offline(ckpt_path, episodes, draws=4):
     """Teacher-forced action fit on held-out demos: does the model predict the expert's labels
@@ -253,15 +266,8 @@ def offline(ckpt_path, episodes, draws=4):
                  shows (the grip, say): the part of the decision that persistence does not make.
     A touch model that uses touch should beat rgb on the dims that touch decides; if it does
     here and not in closed loop, the gap is compounding error, not learning."""
-    import train
-    from tactile_wam import load_checkpoint, model_from_checkpoint
-
-    torch.set_num_threads(1)
-    ckpt = load_checkpoint(ckpt_path)
-    model = model_from_checkpoint(ckpt, "raw")
-    cfg, task = model.cfg, ckpt["tasks"][0]
-    data = train.Windows(train.demos(task, episodes, OFFLINE_SEED, cfg.image_size), cfg,
-                         ckpt["normalization"], cfg.text_len)
+    model, task, data = held_out_windows(ckpt_path, episodes)
+    cfg = model.cfg
     g, n, apb = torch.Generator().manual_seed(0), cfg.frames_per_block, cfg.actions_per_block
     rows = {"pred": [], "label": [], "prev": [], "valid": [], "has_prev": []}
     for lo in range(0, len(data), 64):
@@ -282,11 +288,10 @@ def offline(ckpt_path, episodes, draws=4):
     r = {k: torch.cat(v).flatten(0, 1).double() for k, v in rows.items()}
     fit = {"r2": {}, "r2_change": {}}
     for d, name in enumerate(ACTION_NAMES):
-        for key, ok, base in (("r2", r["valid"][:, d] > 0, 0.0),
+        for key, ok, base in (("r2", r["valid"][:, d] > 0, torch.zeros_like(r["prev"][:, d])),
                               ("r2_change", (r["valid"][:, d] * r["has_prev"][:, d]) > 0,
                                r["prev"][:, d])):
-            base = base[ok] if torch.is_tensor(base) else base
-            y, p = r["label"][ok, d] - base, r["pred"][ok, d] - base
+            y, p = r["label"][ok, d] - base[ok], r["pred"][ok, d] - base[ok]
             spread = (y - y.mean()).square().sum()
             if ok.sum() > 1 and spread > 0:  # else a dim the task does not use, or constant
                 fit[key][name] = round(1 - float((p - y).square().sum() / spread), 4)
@@ -303,15 +308,9 @@ def attention_mass(ckpt_path, episodes, windows=640):
     (softmax of the scores plus the mask and bias, over all heads) on each key group, over the
     first `windows` training-style windows of the held-out demos that `offline` uses."""
     import attention as attn
-    import train
-    from tactile_wam import load_checkpoint, model_from_checkpoint
 
-    torch.set_num_threads(1)
-    ckpt = load_checkpoint(ckpt_path)
-    model = model_from_checkpoint(ckpt, "raw")
-    cfg, task, layout = model.cfg, ckpt["tasks"][0], model.layout
-    data = train.Windows(train.demos(task, episodes, OFFLINE_SEED, cfg.image_size), cfg,
-                         ckpt["normalization"], cfg.text_len)
+    model, task, data = held_out_windows(ckpt_path, episodes)
+    cfg, layout = model.cfg, model.layout
     queries, shares, attend = layout.group == attn.ACTION, [], attn.attend
 
     def spy(q, k, v, mask, backend="sdpa"):  # the loss's full-sequence self-attention
