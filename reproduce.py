@@ -239,6 +239,7 @@ def endings(ckpt_path, trials):
 
 
 ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "grip")
+GRIP_EVENT = 0.5  # normalised grip change that counts as closing or opening (full range: 2)
 OFFLINE_SEED = 4242  # collection seed of the held-out demos (train.py's default is 42)
 
 
@@ -256,7 +257,7 @@ def held_out_windows(ckpt_path, episodes):
 
 
 @torch.no_grad()
-def offline(ckpt_path, episodes, draws=4):
+def offline(ckpt_path, episodes, draws=4, touch="observed"):
     """Teacher-forced action fit on held-out demos: does the model predict the expert's labels
     where it is given the expert's own observations? Every window of `episodes` noise-injected
     expert demos (collected with OFFLINE_SEED), every block's context as the policy builds it,
@@ -264,14 +265,24 @@ def offline(ckpt_path, episodes, draws=4):
       r2         R^2 of the actions (1 is perfect, 0 the labels' mean);
       r2_change  R^2 of the change from the previous step's label, which the state all but
                  shows (the grip, say): the part of the decision that persistence does not make.
+      grip       where the grip label changes (|change| > GRIP_EVENT in normalised units),
+                 per direction, the share of the change the prediction makes (1: all of it,
+                 0: it repeats the previous grip, as a copycat policy does); elsewhere, the
+                 share of steps where the prediction moves the grip that far on its own.
     A touch model that uses touch should beat rgb on the dims that touch decides; if it does
-    here and not in closed loop, the gap is compounding error, not learning."""
+    here and not in closed loop, the gap is compounding error, not learning.
+    touch="rest" shows every window the resting gel (the first frame of the first demo) in
+    place of the observed touch: an intervention that tells what the model reads off contact."""
     model, task, data = held_out_windows(ckpt_path, episodes)
     cfg = model.cfg
+    rest = torch.from_numpy(np.moveaxis(data.episodes[0]["tactile"][0], -1, 0).copy())
     g, n, apb = torch.Generator().manual_seed(0), cfg.frames_per_block, cfg.actions_per_block
     rows = {"pred": [], "label": [], "prev": [], "valid": [], "has_prev": []}
     for lo in range(0, len(data), 64):
         b = data.batch(range(lo, min(lo + 64, len(data))))
+        if touch == "rest":
+            b["tactile"] = rest.expand_as(b["tactile"]).clone()
+            b["tactile_prev"] = rest.expand_as(b["tactile_prev"]).clone()
         for block in range(1, cfg.blocks + 1):
             past = 1 + (block - 1) * n
             obs = {"video": b["video"][:, :past], "tactile": b["tactile"][:, :past],
@@ -295,8 +306,21 @@ def offline(ckpt_path, episodes, draws=4):
             spread = (y - y.mean()).square().sum()
             if ok.sum() > 1 and spread > 0:  # else a dim the task does not use, or constant
                 fit[key][name] = round(1 - float((p - y).square().sum() / spread), 4)
-    return {"task": task, "variant": cfg.variant, "ckpt": ckpt_path, "windows": len(data),
-            "episodes": episodes, "draws": draws, **fit}
+    g = ACTION_NAMES.index("grip")
+    ok = (r["valid"][:, g] * r["has_prev"][:, g]) > 0
+    change, moved = (r["label"][:, g] - r["prev"][:, g]), (r["pred"][:, g] - r["prev"][:, g])
+    for name, event in (("closing", ok & (change > GRIP_EVENT)),
+                        ("opening", ok & (change < -GRIP_EVENT))):
+        if event.any():
+            fit.setdefault("grip", {})[name] = {
+                "events": int(event.sum()),
+                "share_made": round(float((moved[event] / change[event]).mean()), 3)}
+    still = ok & (change.abs() <= GRIP_EVENT)
+    if "grip" in fit:
+        fit["grip"]["moves_on_its_own"] = round(
+            float((moved[still].abs() > GRIP_EVENT).double().mean()), 4)
+    return {"task": task, "variant": cfg.variant, "ckpt": ckpt_path, "touch": touch,
+            "windows": len(data), "episodes": episodes, "draws": draws, **fit}
 
 
 GROUP_NAMES = ("video", "tactile history", "future tactile", "action", "state")
@@ -636,6 +660,8 @@ def main(argv=None):
     p.add_argument("--ckpt", help="reliance, endings, offline, attention: the checkpoint")
     p.add_argument("--out", help="reliance, endings, offline, attention: the JSON to write")
     p.add_argument("--episodes", type=int, default=30, help="offline, attention: held-out demos")
+    p.add_argument("--touch", choices=("observed", "rest"), default="observed",
+                   help="offline: the observed touch, or the resting gel in its place")
     opts = p.parse_args(argv)
     opts.train_args, opts.demo_episodes = [], 200
     if opts.small:
@@ -658,7 +684,8 @@ def main(argv=None):
             with open(opts.out, "w") as f:
                 json.dump(rows, f, indent=1)
     elif opts.command in ("offline", "attention"):
-        res = (offline if opts.command == "offline" else attention_mass)(opts.ckpt, opts.episodes)
+        res = (offline(opts.ckpt, opts.episodes, touch=opts.touch) if opts.command == "offline"
+               else attention_mass(opts.ckpt, opts.episodes))
         if opts.out:
             os.makedirs(os.path.dirname(opts.out) or ".", exist_ok=True)
             with open(opts.out, "w") as f:

@@ -83,6 +83,9 @@ class Config:
     # variant and numerics
     state_in_actions: bool = False  # tried, not the paper: each action token also adds its
     #                                  block's state through a zero-initialised Linear (README)
+    action_change_weight: float = 0.0  # tried, not the paper: an action element whose label
+    #                                    jumps from the step before (a grip closing or opening)
+    #                                    weighs 1 + this in the action loss (README)
     variant: str = "full"
     attention: str = "sdpa"  # or "flex" (CUDA)
     grad_checkpoint: bool = False
@@ -141,6 +144,8 @@ class Config:
     def to_dict(self) -> dict:
         return asdict(self)
 
+
+CHANGE_EVENT = 0.5  # normalised label jump that Config.action_change_weight emphasises
 
 PRESETS = {
     # 30 x 3072 Wan2.2-TI2V-5B backbone: 4,999,787,712 parameters, about 5.04 B with our
@@ -920,7 +925,8 @@ class TactileWAM(nn.Module):
         l_video = self._weighted(v["video"], velocity_target(zv[:, :, 1:], eps_v), weight,
                                  latent_valid, "video", logs)
         l_action = self._weighted(v["action"], velocity_target(action, eps_a), weight,
-                                  batch["action_mask"].to(dev), "action", logs)
+                                  batch["action_mask"].to(dev), "action", logs,
+                                  emphasis=self.change_emphasis(action, batch["action_mask"]))
         total = l_video + l_action
         logs["tactile"] = logs["proxy"] = 0.0
         if parts.tactile:
@@ -970,15 +976,33 @@ class TactileWAM(nn.Module):
         frames = (torch.cat([anchor, predicted], dim=3).transpose(2, 3) + 1) / 2  # (C, B, n + 1..)
         return proxy.phi(frames[:, :, :-1], frames[:, :, 1:]).transpose(0, 1)  # (B, C, n, 6)
 
-    def _weighted(self, pred, target, weight, valid, name, logs):
+    def change_emphasis(self, action: torch.Tensor, mask: torch.Tensor) -> torch.Tensor | None:
+        """Per-element action-loss factors (B, K, D_a) of Config.action_change_weight: 1, or
+        1 + w where the label jumps by more than CHANGE_EVENT from the window's step before.
+        Such steps are rare (a grip closes and opens once an episode) and the rest of the
+        window often shows the previous action (touch feels the held object), so without
+        weight a policy can learn to repeat it. None when the weight is 0 (the paper)."""
+        w = self.cfg.action_change_weight
+        if not w:
+            return None
+        mask = mask.to(action.device)
+        jump = (action[:, 1:] - action[:, :-1]).abs() > CHANGE_EVENT
+        jump = jump & mask[:, 1:] & mask[:, :-1]
+        return 1 + w * torch.cat([torch.zeros_like(jump[:, :1]), jump], 1).to(action.dtype)
+
+    def _weighted(self, pred, target, weight, valid, name, logs, emphasis=None):
         """Timestep-weighted MSE averaged over valid elements, overall and per block.
 
         valid: None, or a bool tensor broadcastable to pred (latents: as (B, C L, z, h, w)).
+        emphasis: None, or per-element factors on the error (the sums over `valid` still
+        normalise, so factors above 1 add weight).
         """
         c = self.cfg.blocks
         if pred.ndim == 5:  # latents (B, z, C L, h, w) -> (B, C L, z, h, w)
             pred, target = pred.transpose(1, 2), target.transpose(1, 2)
         err = (pred - target).pow(2)
+        if emphasis is not None:
+            err = err * emphasis
         valid = torch.ones_like(err) if valid is None else valid.expand_as(err).float()
         err, valid = err.reshape(err.shape[0], c, -1), valid.reshape(err.shape[0], c, -1)
         weighted = err * weight[:, :, None] * valid

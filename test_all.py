@@ -633,6 +633,33 @@ def test_precomputed_touch_targets_give_the_same_loss():
     assert logs_pre == logs
 
 
+def test_action_change_weight_adds_weight_at_label_jumps_only():
+    cfg = Config.preset("tiny", variant="rgb", action_change_weight=4.0)
+    model = _perturb(TactileWAM(cfg))
+    action = torch.zeros(1, 5, cfg.action_dim)
+    action[0, 3:, -1] = 1.0  # the grip closes at step 3
+    action[0, 1, 0] = 0.4  # a move below CHANGE_EVENT
+    mask = torch.ones_like(action, dtype=torch.bool)
+    emphasis = model.change_emphasis(action, mask)
+    expected = torch.ones_like(action)
+    expected[0, 3, -1] = 5.0
+    assert torch.equal(emphasis, expected)
+    mask[0, 2, -1] = False  # a jump from a padded element is no jump
+    assert torch.equal(model.change_emphasis(action, mask), torch.ones_like(action))
+    # On a batch: random labels jump (52 elements), so the action loss grows and the video loss
+    # stays; labels that never jump give the paper's logs exactly.
+    batch, noise = example_batch(cfg, 2, seed=1), _fixed_noise(model)
+    paper = _perturb(TactileWAM(Config.preset("tiny", variant="rgb")))
+    paper.load_state_dict(model.state_dict())
+    _, logs = model.loss(batch, noise=noise)
+    _, logs_paper = paper.loss(batch, noise=noise)
+    assert logs["video"] == logs_paper["video"] and logs["action"] > logs_paper["action"]
+    flat = {**batch, "action": batch["action"][:, :1].expand_as(batch["action"]).contiguous()}
+    _, logs = model.loss(flat, noise=noise)
+    _, logs_paper = paper.loss(flat, noise=noise)
+    assert logs == logs_paper
+
+
 def test_streamed_proxy_decode_equals_decoding_each_block():
     cfg = Config.preset("tiny", blocks=3, latents_per_block=2)
     model = _perturb(TactileWAM(cfg))
