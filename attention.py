@@ -124,8 +124,13 @@ VIDEOCLEAN_RULES = ("literal", "closed")
 BIAS_KEYS = ("future", "future+anchor")
 
 
-def build_mask(layout: TokenLayout, videoclean: bool, rule: str = "literal") -> torch.Tensor:
-    """Boolean allowed-matrix (N_query, N_key): True where query q may read key k."""
+def build_mask(layout: TokenLayout, videoclean: bool, rule: str = "literal",
+               actions_read_future_touch: bool = True) -> torch.Tensor:
+    """Boolean allowed-matrix (N_query, N_key): True where query q may read key k.
+
+    actions_read_future_touch=False (tried, not the paper) keeps action queries off the
+    noisy touch of their own block, so that an action is decided from the observed past and
+    not read off the future touch that is denoised with it."""
     if rule not in VIDEOCLEAN_RULES:
         raise ValueError(f"videoclean rule must be one of {VIDEOCLEAN_RULES}, got {rule=}")
     g, b, c = layout.group, layout.block, layout.clean
@@ -149,6 +154,8 @@ def build_mask(layout: TokenLayout, videoclean: bool, rule: str = "literal") -> 
     own_video = video_sees | state_k | (action_k & video_reads_action)
     noisy_video = video_q & ~cq & ((past & video_sees) | (own & own_video))
     readers = (touch_q | (gq == ACTION)) & ~cq & (past | own)
+    if not actions_read_future_touch:
+        readers &= ~((gq == ACTION) & (gk == FUTURE_TACTILE))
     allowed = clean_video | clean_touch | noisy_video | readers
     return allowed | torch.eye(len(layout), dtype=torch.bool)
 

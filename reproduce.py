@@ -271,11 +271,31 @@ def offline(ckpt_path, episodes, draws=4, touch="observed"):
                  share of steps where the prediction moves the grip that far on its own.
     A touch model that uses touch should beat rgb on the dims that touch decides; if it does
     here and not in closed loop, the gap is compounding error, not learning.
-    touch="rest" shows every window the resting gel (the first frame of the first demo) in
-    place of the observed touch: an intervention that tells what the model reads off contact."""
+    Interventions (touch models):
+      rest          every window shows the resting gel (the first frame of the first demo) in
+                    place of the observed touch: what the model reads off contact;
+      future-truth  at every Euler step the block's future touch is replaced by the demo's own
+                    future, noised to the step's level (inpainting): does the action follow
+                    the future touch it generates?
+      future-held   the same with the block's last observed touch latent repeated: the future
+                    in which nothing changes."""
     model, task, data = held_out_windows(ckpt_path, episodes)
     cfg = model.cfg
     rest = torch.from_numpy(np.moveaxis(data.episodes[0]["tactile"][0], -1, 0).copy())
+    clamp, denoise = {}, model.denoise
+    if touch.startswith("future"):
+        sigmas = model.schedule.inference_sigmas(cfg.sample_steps).tolist()
+
+        def clamped(layout, inputs, *args):
+            if "clean_video" not in inputs:  # an Euler step's call (the past is cached)
+                s = sigmas[clamp["step"] % cfg.sample_steps]
+                z = clamp["future"]
+                inputs = {**inputs, "tactile": (1 - s) * z + s * torch.randn(
+                    z.shape, generator=g)}
+                clamp["step"] += 1
+            return denoise(layout, inputs, *args)
+
+        model.denoise = clamped
     g, n, apb = torch.Generator().manual_seed(0), cfg.frames_per_block, cfg.actions_per_block
     rows = {"pred": [], "label": [], "prev": [], "valid": [], "has_prev": []}
     for lo in range(0, len(data), 64):
@@ -283,11 +303,18 @@ def offline(ckpt_path, episodes, draws=4, touch="observed"):
         if touch == "rest":
             b["tactile"] = rest.expand_as(b["tactile"]).clone()
             b["tactile_prev"] = rest.expand_as(b["tactile_prev"]).clone()
+        if touch.startswith("future"):
+            zt, _ = model.encode(b["tactile"], cfg.tactile_size)  # (B, z, 1 + C L, h, w)
         for block in range(1, cfg.blocks + 1):
             past = 1 + (block - 1) * n
             obs = {"video": b["video"][:, :past], "tactile": b["tactile"][:, :past],
                    "tactile_prev": b["tactile_prev"], "state": b["state"][:, block - 1],
                    "text_tokens": b["text_tokens"]}
+            if touch.startswith("future"):
+                lpb, last = cfg.latents_per_block, (block - 1) * cfg.latents_per_block
+                clamp["step"], clamp["future"] = 0, (
+                    zt[:, :, last + 1:last + 1 + lpb] if touch == "future-truth"
+                    else zt[:, :, last:last + 1].expand(-1, -1, lpb, -1, -1))
             chunk = torch.stack([model.sample(obs, block, generator=g)["action_normalized"]
                                  for _ in range(draws)]).mean(0)
             j = torch.arange(cfg.execute) + (block - 1) * apb  # executed actions' indices
@@ -306,6 +333,7 @@ def offline(ckpt_path, episodes, draws=4, touch="observed"):
             spread = (y - y.mean()).square().sum()
             if ok.sum() > 1 and spread > 0:  # else a dim the task does not use, or constant
                 fit[key][name] = round(1 - float((p - y).square().sum() / spread), 4)
+    model.denoise = denoise
     g = ACTION_NAMES.index("grip")
     ok = (r["valid"][:, g] * r["has_prev"][:, g]) > 0
     change, moved = (r["label"][:, g] - r["prev"][:, g]), (r["pred"][:, g] - r["prev"][:, g])
@@ -321,6 +349,71 @@ def offline(ckpt_path, episodes, draws=4, touch="observed"):
             float((moved[still].abs() > GRIP_EVENT).double().mean()), 4)
     return {"task": task, "variant": cfg.variant, "ckpt": ckpt_path, "touch": touch,
             "windows": len(data), "episodes": episodes, "draws": draws, **fit}
+
+
+@torch.no_grad()
+def grip_by_noise(ckpt_path, episodes, sigmas=(0.95, 0.8, 0.6, 0.4, 0.2, 0.05), draws=4):
+    """Where a grip change is decided, by noise level: the training loss's forward on every
+    held-out window (as `offline`'s) whose labels close or open the grip (|change| >
+    GRIP_EVENT), every block at one noise level sigma, the future video and touch noised from
+    the truth at that level, as in training. Per sigma and direction, the share of the change
+    that the predicted clean action x0-hat = x_s - sigma v-hat makes at the change (1: all, 0:
+    it repeats the previous grip), the mean over `draws` noise draws. Near sigma = 1 the future
+    frames are noise and the change must come from the context; near 0 the noised truth shows
+    it (the pads lose contact), so a model can read it off the future it is denoising. Training
+    weighs sigma near 1 least (FlowSchedule's weights)."""
+    from tactile_wam import interpolate, predict_x0
+
+    model, task, data = held_out_windows(ckpt_path, episodes)
+    cfg, g = model.cfg, ACTION_NAMES.index("grip")
+    picked, jumps = [], []
+    for lo in range(0, len(data), 256):
+        b = data.batch(range(lo, min(lo + 256, len(data))))
+        a, m = b["action"][..., g], b["action_mask"][..., g]
+        jump = (a[:, 1:] - a[:, :-1]) * (m[:, 1:] & m[:, :-1])
+        has = (jump.abs() > GRIP_EVENT).any(1)
+        picked += (lo + torch.nonzero(has).flatten()).tolist()
+    if not picked:
+        return {"task": task, "variant": cfg.variant, "ckpt": ckpt_path, "windows": 0}
+    seen, spy = [], model._weighted
+
+    def capture(pred, target, weight, valid, name, logs, emphasis=None):
+        if name == "action":
+            seen.append(pred)
+        return spy(pred, target, weight, valid, name, logs, emphasis)
+
+    model._weighted, out = capture, {}
+    gen = torch.Generator().manual_seed(0)
+    levels = model.schedule.sigmas
+    try:
+        for sigma in sigmas:
+            level = int((levels - sigma).abs().argmin())
+            made = {"closing": [], "opening": []}
+            for lo in range(0, len(picked), 64):
+                b = data.batch(picked[lo:lo + 64])
+                a = b["action"]
+                prev, label, ok = a[:, :-1, g], a[:, 1:, g], (b["action_mask"][:, 1:, g]
+                                                             & b["action_mask"][:, :-1, g])
+                share = []
+                for _ in range(draws):
+                    noise = model.draw_noise(len(a), gen)
+                    noise["level"].fill_(level)
+                    seen.clear()
+                    model.loss(b, noise=noise)
+                    s = levels[level]
+                    x0 = predict_x0(interpolate(a, noise["action"], s), seen[0], s)[:, 1:, g]
+                    share.append((x0 - prev) / (label - prev).where(ok, torch.ones_like(prev)))
+                share = torch.stack(share).mean(0)
+                for name, event in (("closing", ok & (label - prev > GRIP_EVENT)),
+                                    ("opening", ok & (label - prev < -GRIP_EVENT))):
+                    made[name].append(share[event])
+            out[f"{float(levels[level]):.2f}"] = {
+                k: {"events": len(torch.cat(v)), "share_made": round(float(torch.cat(v).mean()), 3)}
+                for k, v in made.items() if len(torch.cat(v))}
+    finally:
+        model._weighted = spy
+    return {"task": task, "variant": cfg.variant, "ckpt": ckpt_path, "windows": len(picked),
+            "episodes": episodes, "draws": draws, "by_sigma": out}
 
 
 GROUP_NAMES = ("video", "tactile history", "future tactile", "action", "state")
@@ -639,7 +732,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("command", nargs="?", default="sweep",
                    choices=("sweep", "report", "reliance", "misalignment", "agreement",
-                            "endings", "offline", "attention"))
+                            "endings", "offline", "attention", "grip-by-noise"))
     p.add_argument("--tasks", help="comma-separated (default: every needs_touch task, then the "
                    "control task)")
     p.add_argument("--variants", default=",".join(VARIANT_ORDER),
@@ -660,8 +753,8 @@ def main(argv=None):
     p.add_argument("--ckpt", help="reliance, endings, offline, attention: the checkpoint")
     p.add_argument("--out", help="reliance, endings, offline, attention: the JSON to write")
     p.add_argument("--episodes", type=int, default=30, help="offline, attention: held-out demos")
-    p.add_argument("--touch", choices=("observed", "rest"), default="observed",
-                   help="offline: the observed touch, or the resting gel in its place")
+    p.add_argument("--touch", choices=("observed", "rest", "future-truth", "future-held"),
+                   default="observed", help="offline: the observed touch, or an intervention")
     opts = p.parse_args(argv)
     opts.train_args, opts.demo_episodes = [], 200
     if opts.small:
@@ -683,9 +776,10 @@ def main(argv=None):
         if opts.out:
             with open(opts.out, "w") as f:
                 json.dump(rows, f, indent=1)
-    elif opts.command in ("offline", "attention"):
+    elif opts.command in ("offline", "attention", "grip-by-noise"):
         res = (offline(opts.ckpt, opts.episodes, touch=opts.touch) if opts.command == "offline"
-               else attention_mass(opts.ckpt, opts.episodes))
+               else attention_mass(opts.ckpt, opts.episodes) if opts.command == "attention"
+               else grip_by_noise(opts.ckpt, opts.episodes))
         if opts.out:
             os.makedirs(os.path.dirname(opts.out) or ".", exist_ok=True)
             with open(opts.out, "w") as f:

@@ -86,6 +86,8 @@ class Config:
     action_change_weight: float = 0.0  # tried, not the paper: an action element whose label
     #                                    jumps from the step before (a grip closing or opening)
     #                                    weighs 1 + this in the action loss (README)
+    actions_read_future_touch: bool = True  # the paper; False (tried): action queries do not
+    #                                         read their block's noisy touch (attention.py)
     variant: str = "full"
     attention: str = "sdpa"  # or "flex" (CUDA)
     grad_checkpoint: bool = False
@@ -656,7 +658,8 @@ class TactileWAM(nn.Module):
             self.schedule = FlowSchedule(cfg.train_levels, cfg.shift)
             layout = attn.token_layout(cfg.blocks, cfg.latents_per_block, vh * vw // 4,
                                        th * tw // 4, cfg.actions_per_block, parts.tactile)
-            allowed = attn.build_mask(layout, parts.videoclean, cfg.videoclean_rule)
+            allowed = attn.build_mask(layout, parts.videoclean, cfg.videoclean_rule,
+                                      cfg.actions_read_future_touch)
             angles = rope_angles(layout, d // cfg.heads, self.video_grid, th * tw // 4,
                                  cfg.latents_per_block, cfg.actions_per_block)
         self.layout = layout

@@ -151,6 +151,16 @@ def test_mask_matches_the_teacher_forcing_table(videoclean, rule, table):
         assert got == set(table[q].split()), q
 
 
+@pytest.mark.parametrize("videoclean", [True, False])
+def test_actions_off_future_touch_removes_those_links_only(videoclean):
+    lay = attn.token_layout(3, 2, 2, 3, 4)
+    paper = attn.build_mask(lay, videoclean)
+    tried = attn.build_mask(lay, videoclean, actions_read_future_touch=False)
+    cut = ((lay.group == attn.ACTION)[:, None] & (lay.group == attn.FUTURE_TACTILE)[None])
+    assert (paper & cut).any() and not (tried & cut).any()
+    assert torch.equal(tried, paper & ~cut)
+
+
 def test_mask_properties_on_the_full_layout():
     cfg = Config.preset("full")
     with torch.device("meta"):
