@@ -298,31 +298,35 @@ def offline(ckpt_path, episodes, draws=4, touch="observed"):
         model.denoise = clamped
     g, n, apb = torch.Generator().manual_seed(0), cfg.frames_per_block, cfg.actions_per_block
     rows = {"pred": [], "label": [], "prev": [], "valid": [], "has_prev": []}
-    for lo in range(0, len(data), 64):
-        b = data.batch(range(lo, min(lo + 64, len(data))))
-        if touch == "rest":
-            b["tactile"] = rest.expand_as(b["tactile"]).clone()
-            b["tactile_prev"] = rest.expand_as(b["tactile_prev"]).clone()
-        if touch.startswith("future"):
-            zt, _ = model.encode(b["tactile"], cfg.tactile_size)  # (B, z, 1 + C L, h, w)
-        for block in range(1, cfg.blocks + 1):
-            past = 1 + (block - 1) * n
-            obs = {"video": b["video"][:, :past], "tactile": b["tactile"][:, :past],
-                   "tactile_prev": b["tactile_prev"], "state": b["state"][:, block - 1],
-                   "text_tokens": b["text_tokens"]}
+    try:
+        for lo in range(0, len(data), 64):
+            b = data.batch(range(lo, min(lo + 64, len(data))))
+            if touch == "rest":
+                b["tactile"] = rest.expand_as(b["tactile"]).clone()
+                b["tactile_prev"] = rest.expand_as(b["tactile_prev"]).clone()
             if touch.startswith("future"):
-                lpb, last = cfg.latents_per_block, (block - 1) * cfg.latents_per_block
-                clamp["step"], clamp["future"] = 0, (
-                    zt[:, :, last + 1:last + 1 + lpb] if touch == "future-truth"
-                    else zt[:, :, last:last + 1].expand(-1, -1, lpb, -1, -1))
-            chunk = torch.stack([model.sample(obs, block, generator=g)["action_normalized"]
-                                 for _ in range(draws)]).mean(0)
-            j = torch.arange(cfg.execute) + (block - 1) * apb  # executed actions' indices
-            rows["pred"].append(chunk[:, :cfg.execute])
-            rows["label"].append(b["action"][:, j])
-            rows["prev"].append(b["action"][:, (j - 1).clamp(min=0)])
-            rows["valid"].append(b["action_mask"][:, j])
-            rows["has_prev"].append(b["action_mask"][:, (j - 1).clamp(min=0)] & (j > 0)[:, None])
+                zt, _ = model.encode(b["tactile"], cfg.tactile_size)  # (B, z, 1 + C L, h, w)
+            for block in range(1, cfg.blocks + 1):
+                past = 1 + (block - 1) * n
+                obs = {"video": b["video"][:, :past], "tactile": b["tactile"][:, :past],
+                       "tactile_prev": b["tactile_prev"], "state": b["state"][:, block - 1],
+                       "text_tokens": b["text_tokens"]}
+                if touch.startswith("future"):
+                    lpb, last = cfg.latents_per_block, (block - 1) * cfg.latents_per_block
+                    clamp["step"], clamp["future"] = 0, (
+                        zt[:, :, last + 1:last + 1 + lpb] if touch == "future-truth"
+                        else zt[:, :, last:last + 1].expand(-1, -1, lpb, -1, -1))
+                chunk = torch.stack([model.sample(obs, block, generator=g)["action_normalized"]
+                                     for _ in range(draws)]).mean(0)
+                j = torch.arange(cfg.execute) + (block - 1) * apb  # executed actions' indices
+                rows["pred"].append(chunk[:, :cfg.execute])
+                rows["label"].append(b["action"][:, j])
+                rows["prev"].append(b["action"][:, (j - 1).clamp(min=0)])
+                rows["valid"].append(b["action_mask"][:, j])
+                rows["has_prev"].append(b["action_mask"][:, (j - 1).clamp(min=0)]
+                                        & (j > 0)[:, None])
+    finally:
+        model.denoise = denoise
     r = {k: torch.cat(v).flatten(0, 1).double() for k, v in rows.items()}
     fit = {"r2": {}, "r2_change": {}}
     for d, name in enumerate(ACTION_NAMES):
@@ -333,10 +337,9 @@ def offline(ckpt_path, episodes, draws=4, touch="observed"):
             spread = (y - y.mean()).square().sum()
             if ok.sum() > 1 and spread > 0:  # else a dim the task does not use, or constant
                 fit[key][name] = round(1 - float((p - y).square().sum() / spread), 4)
-    model.denoise = denoise
-    g = ACTION_NAMES.index("grip")
-    ok = (r["valid"][:, g] * r["has_prev"][:, g]) > 0
-    change, moved = (r["label"][:, g] - r["prev"][:, g]), (r["pred"][:, g] - r["prev"][:, g])
+    gi = ACTION_NAMES.index("grip")
+    ok = (r["valid"][:, gi] * r["has_prev"][:, gi]) > 0
+    change, moved = r["label"][:, gi] - r["prev"][:, gi], r["pred"][:, gi] - r["prev"][:, gi]
     for name, event in (("closing", ok & (change > GRIP_EVENT)),
                         ("opening", ok & (change < -GRIP_EVENT))):
         if event.any():

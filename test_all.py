@@ -1532,6 +1532,9 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
     assert fit["windows"] == sum(len(ep["action"]) for ep in held_out)
     assert fit["r2"] and set(fit["r2"]) <= set(reproduce.ACTION_NAMES)
     assert all(r <= 1 for r in fit["r2"].values())
+    for touch in ("rest", "future-truth", "future-held"):  # interventions move the actions
+        moved = reproduce.offline(ckpt, episodes=2, draws=1, touch=touch)
+        assert moved["windows"] == fit["windows"] and moved["r2"] != fit["r2"], touch
     looks = reproduce.attention_mass(ckpt, episodes=2, windows=8)["layers"]
     assert len(looks) == model.cfg.depth  # each layer's shares are a whole softmax row's
     assert all(abs(sum(row.values()) - 1) < 1e-4 and row["state"] > 0 for row in looks)
