@@ -23,6 +23,8 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import torch
 
+from tactile_wam import CHANGE_EVENT
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS_DIR = "results"
 SEEDS = (42, 43, 44)  # training seeds; 42 is train.py's default
@@ -239,7 +241,19 @@ def endings(ckpt_path, trials):
 
 
 ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "grip")
-GRIP_EVENT = 0.5  # normalised grip change that counts as closing or opening (full range: 2)
+GRIP_EVENT = CHANGE_EVENT  # normalised grip change that counts as closing or opening (range 2)
+
+
+def grip_events(made, change, ok):
+    """{closing, opening: {events, share_made}} over the elements `ok` whose label changes by
+    more than GRIP_EVENT up or down; made: the share of each change the prediction makes."""
+    out = {}
+    for name, event in (("closing", ok & (change > GRIP_EVENT)),
+                        ("opening", ok & (change < -GRIP_EVENT))):
+        if event.any():
+            out[name] = {"events": int(event.sum()),
+                         "share_made": round(float(made[event].mean()), 3)}
+    return out
 OFFLINE_SEED = 4242  # collection seed of the held-out demos (train.py's default is 42)
 
 
@@ -340,16 +354,11 @@ def offline(ckpt_path, episodes, draws=4, touch="observed"):
     gi = ACTION_NAMES.index("grip")
     ok = (r["valid"][:, gi] * r["has_prev"][:, gi]) > 0
     change, moved = r["label"][:, gi] - r["prev"][:, gi], r["pred"][:, gi] - r["prev"][:, gi]
-    for name, event in (("closing", ok & (change > GRIP_EVENT)),
-                        ("opening", ok & (change < -GRIP_EVENT))):
-        if event.any():
-            fit.setdefault("grip", {})[name] = {
-                "events": int(event.sum()),
-                "share_made": round(float((moved[event] / change[event]).mean()), 3)}
-    still = ok & (change.abs() <= GRIP_EVENT)
-    if "grip" in fit:
-        fit["grip"]["moves_on_its_own"] = round(
-            float((moved[still].abs() > GRIP_EVENT).double().mean()), 4)
+    events = grip_events(moved / change, change, ok)
+    if events:
+        still = ok & (change.abs() <= GRIP_EVENT)
+        fit["grip"] = {**events, "moves_on_its_own": round(
+            float((moved[still].abs() > GRIP_EVENT).double().mean()), 4)}
     return {"task": task, "variant": cfg.variant, "ckpt": ckpt_path, "touch": touch,
             "windows": len(data), "episodes": episodes, "draws": draws, **fit}
 
@@ -369,7 +378,7 @@ def grip_by_noise(ckpt_path, episodes, sigmas=(0.95, 0.8, 0.6, 0.4, 0.2, 0.05), 
 
     model, task, data = held_out_windows(ckpt_path, episodes)
     cfg, g = model.cfg, ACTION_NAMES.index("grip")
-    picked, jumps = [], []
+    picked = []
     for lo in range(0, len(data), 256):
         b = data.batch(range(lo, min(lo + 256, len(data))))
         a, m = b["action"][..., g], b["action_mask"][..., g]
@@ -388,12 +397,12 @@ def grip_by_noise(ckpt_path, episodes, sigmas=(0.95, 0.8, 0.6, 0.4, 0.2, 0.05), 
     model._weighted, out = capture, {}
     gen = torch.Generator().manual_seed(0)
     levels = model.schedule.sigmas
+    batches = [data.batch(picked[lo:lo + 64]) for lo in range(0, len(picked), 64)]
     try:
         for sigma in sigmas:
             level = int((levels - sigma).abs().argmin())
-            made = {"closing": [], "opening": []}
-            for lo in range(0, len(picked), 64):
-                b = data.batch(picked[lo:lo + 64])
+            made, changes, oks = [], [], []
+            for b in batches:
                 a = b["action"]
                 prev, label, ok = a[:, :-1, g], a[:, 1:, g], (b["action_mask"][:, 1:, g]
                                                              & b["action_mask"][:, :-1, g])
@@ -406,13 +415,11 @@ def grip_by_noise(ckpt_path, episodes, sigmas=(0.95, 0.8, 0.6, 0.4, 0.2, 0.05), 
                     s = levels[level]
                     x0 = predict_x0(interpolate(a, noise["action"], s), seen[0], s)[:, 1:, g]
                     share.append((x0 - prev) / (label - prev).where(ok, torch.ones_like(prev)))
-                share = torch.stack(share).mean(0)
-                for name, event in (("closing", ok & (label - prev > GRIP_EVENT)),
-                                    ("opening", ok & (label - prev < -GRIP_EVENT))):
-                    made[name].append(share[event])
-            out[f"{float(levels[level]):.2f}"] = {
-                k: {"events": len(torch.cat(v)), "share_made": round(float(torch.cat(v).mean()), 3)}
-                for k, v in made.items() if len(torch.cat(v))}
+                made.append(torch.stack(share).mean(0).flatten())
+                changes.append((label - prev).flatten())
+                oks.append(ok.flatten())
+            out[f"{float(levels[level]):.2f}"] = grip_events(
+                torch.cat(made), torch.cat(changes), torch.cat(oks))
     finally:
         model._weighted = spy
     return {"task": task, "variant": cfg.variant, "ckpt": ckpt_path, "windows": len(picked),
