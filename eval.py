@@ -250,10 +250,10 @@ def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execu
 
     `parallel` environments run in lockstep; at each control step every model trial that must
     replan joins one batched model call. A finished trial's environment takes the next seed.
-    Each trial keeps its own seed and noise whatever `parallel` is, and the test's outcomes
-    match one trial at a time; but a batched call can round differently from a batch of one,
-    which moved the peak force of 2 of 8 trained `lift` trials by up to 0.05 N (successes
-    unchanged). `parallel=1` is the exact one-at-a-time result.
+    Each trial keeps its own seed and noise whatever `parallel` is, and a batched call gives
+    each row bit for bit what it gives alone (`tactile_wam.Linear`, `without_onednn`), so every
+    trial's outcome, forces and end pose equal those of running the trials one at a time
+    (tested; 20 of 20 trained `lift` trials identical in every field).
     """
     import cv2
 

@@ -234,10 +234,8 @@ def endings(ckpt_path, trials):
     torch.set_num_threads(1)
     ckpt = load_checkpoint(ckpt_path)
     model = model_from_checkpoint(ckpt, "raw")
-    # One trial at a time: a batched call can round differently from a batch of one, and a
-    # rounding can move a contact-rich trial's forces (seen on lift).
     return run_trials(ckpt["tasks"][0], "model", trials, False, model,
-                      size=model.cfg.image_size, seed_base=VALIDATION_SEED_BASE, parallel=1)
+                      size=model.cfg.image_size, seed_base=VALIDATION_SEED_BASE)
 
 
 ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "grip")

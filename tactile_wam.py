@@ -6,6 +6,7 @@ data; x_s = (1 - s) x0 + s eps and the model predicts the velocity v = eps - x0 
 
 import math
 from collections import defaultdict
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 
 import torch
@@ -514,6 +515,38 @@ def unpatchify(x: torch.Tensor, frames: int, grid: tuple) -> torch.Tensor:
     return x.reshape(b, -1, frames, 2 * grid[0], 2 * grid[1])
 
 
+GEMM_MIN_ROWS = 16  # below this many rows the CPU's GEMM takes kernels that round otherwise
+
+
+class Linear(nn.Linear):
+    """nn.Linear whose every row comes out the same however many rows come with it.
+
+    Below about 16 rows the CPU's GEMM switches to kernels that round differently, so one
+    trial's 4 action and 1 state rows would not give what they give inside a batched
+    evaluation call. Fewer rows are padded with zeros; training batches never are that few.
+    """
+
+    def forward(self, x):
+        rows = x.numel() // x.shape[-1] if x.shape[-1] else 0
+        if x.device.type != "cpu" or rows >= GEMM_MIN_ROWS or rows == 0:
+            return super().forward(x)
+        padded = F.pad(x.reshape(rows, x.shape[-1]), (0, 0, 0, GEMM_MIN_ROWS - rows))
+        return super().forward(padded)[:rows].reshape(*x.shape[:-1], self.out_features)
+
+
+@contextmanager
+def without_onednn():
+    """CPU convolutions through ATen's own kernels, which compute each sample on its own;
+    oneDNN's pick their blocking by batch size, so a batched evaluation call would round
+    otherwise than a trial alone. Training keeps oneDNN (its batch size never changes)."""
+    was = torch.backends.mkldnn.enabled
+    torch.backends.mkldnn.enabled = False
+    try:
+        yield
+    finally:
+        torch.backends.mkldnn.enabled = was
+
+
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
     return x * (1 + scale) + shift
 
@@ -534,7 +567,7 @@ class Attention(nn.Module):
 
     def __init__(self, dim: int, heads: int, eps: float):
         super().__init__()
-        self.q, self.k, self.v, self.o = (nn.Linear(dim, dim) for _ in range(4))
+        self.q, self.k, self.v, self.o = (Linear(dim, dim) for _ in range(4))
         self.norm_q, self.norm_k = RMSNorm(dim, eps), RMSNorm(dim, eps)
         self.heads = heads
 
@@ -575,8 +608,8 @@ class WanBlock(nn.Module):
         self.norm3 = nn.LayerNorm(d, eps=cfg.eps)
         self.cross_attn = Attention(d, cfg.heads, cfg.eps)
         self.norm2 = nn.LayerNorm(d, eps=cfg.eps, elementwise_affine=False)
-        self.ffn = nn.Sequential(nn.Linear(d, cfg.ffn_dim), nn.GELU(approximate="tanh"),
-                                 nn.Linear(cfg.ffn_dim, d))
+        self.ffn = nn.Sequential(Linear(d, cfg.ffn_dim), nn.GELU(approximate="tanh"),
+                                 Linear(cfg.ffn_dim, d))
         self.modulation = nn.Parameter(torch.zeros(1, 6, d))
         self.backend = cfg.attention
 
@@ -600,7 +633,7 @@ class Head(nn.Module):
     def __init__(self, dim: int, out: int, eps: float):
         super().__init__()
         self.norm = nn.LayerNorm(dim, eps=eps, elementwise_affine=False)
-        self.head = nn.Linear(dim, out)
+        self.head = Linear(dim, out)
         self.modulation = nn.Parameter(torch.zeros(1, 2, dim))
 
     def features(self, x, e0):
@@ -624,29 +657,29 @@ class TactileWAM(nn.Module):
         d, z, parts = cfg.dim, cfg.latent_channels, cfg.parts
         # Wan2.2 backbone, named as its state dict so a real checkpoint loads without a key map.
         self.patch_embedding = nn.Conv3d(z, d, (1, 2, 2), stride=(1, 2, 2))
-        self.text_embedding = nn.Sequential(nn.Linear(cfg.text_dim, d),
-                                            nn.GELU(approximate="tanh"), nn.Linear(d, d))
-        self.time_embedding = nn.Sequential(nn.Linear(cfg.freq_dim, d), nn.SiLU(),
-                                            nn.Linear(d, d))
-        self.time_projection = nn.Sequential(nn.SiLU(), nn.Linear(d, 6 * d))
+        self.text_embedding = nn.Sequential(Linear(cfg.text_dim, d),
+                                            nn.GELU(approximate="tanh"), Linear(d, d))
+        self.time_embedding = nn.Sequential(Linear(cfg.freq_dim, d), nn.SiLU(),
+                                            Linear(d, d))
+        self.time_projection = nn.Sequential(nn.SiLU(), Linear(d, 6 * d))
         self.blocks = nn.ModuleList(WanBlock(cfg) for _ in range(cfg.depth))
         self.head = Head(d, z * 4, cfg.eps)
         # New modules: touch, action and state tokenisers and heads (App. B).
         if parts.tactile:
-            self.tactile_embedding = nn.Linear(4 * z, d)
+            self.tactile_embedding = Linear(4 * z, d)
             self.tactile_modality = nn.Parameter(torch.zeros(d))
-            self.tactile_head = nn.Linear(d, 4 * z)
-        self.action_embedding = nn.Linear(cfg.action_dim, d)
-        self.action_time = nn.Sequential(nn.Linear(2 * d, d), nn.SiLU(), nn.Linear(d, d))
-        self.action_head = nn.Sequential(nn.Linear(d, cfg.action_hidden), nn.ReLU(),
-                                         nn.Linear(cfg.action_hidden, cfg.action_dim))
-        self.state_embedding = nn.Sequential(nn.Linear(cfg.action_dim, d), nn.SiLU(),
-                                             nn.Linear(d, d))
+            self.tactile_head = Linear(d, 4 * z)
+        self.action_embedding = Linear(cfg.action_dim, d)
+        self.action_time = nn.Sequential(Linear(2 * d, d), nn.SiLU(), Linear(d, d))
+        self.action_head = nn.Sequential(Linear(d, cfg.action_hidden), nn.ReLU(),
+                                         Linear(cfg.action_hidden, cfg.action_dim))
+        self.state_embedding = nn.Sequential(Linear(cfg.action_dim, d), nn.SiLU(),
+                                             Linear(d, d))
         # Frozen stand-ins for the Wan VAE and UMT5.
         self.vae = CausalVAE(z, cfg.spatial_factor, cfg.vae_width)
         self.text_encoder = TextStandIn(cfg.text_dim)
         if cfg.state_in_actions:
-            self.action_state = nn.Linear(cfg.action_dim, d)
+            self.action_state = Linear(cfg.action_dim, d)
         for name in ("action", "state"):  # 1st / 99th percentiles, set from the data
             self.register_buffer(f"{name}_q01", torch.full((cfg.action_dim,), -1.0))
             self.register_buffer(f"{name}_q99", torch.ones(cfg.action_dim))
@@ -1034,6 +1067,7 @@ class TactileWAM(nn.Module):
         return noise
 
     @torch.no_grad()
+    @without_onednn()
     def sample(self, obs: dict, block: int = 1, steps: int | None = None, use_cache: bool = True,
                generator: torch.Generator | None = None, noise: dict | None = None) -> dict:
         """Predict block `block` (1..C) given the clean past; Euler steps on the flow ODE.

@@ -1181,41 +1181,47 @@ def test_policy_window_ends_now_and_keeps_the_past():
 def test_lockstep_evaluation_matches_one_trial_at_a_time():
     from eval import run_trials
 
-    model = _perturb(TactileWAM(Config.preset("tiny")), scale=0.3).eval()
+    model = _perturb(TactileWAM(Config.preset("tiny")), scale=0.05).eval()
     one = run_trials("peg", "model", 4, False, model, execute=2, steps=2, parallel=1)
     many = run_trials("peg", "model", 4, False, model, execute=2, steps=2, parallel=3)
-    assert one == many
+    assert one == many  # every field: outcome, steps, peak force, where the plug ended
+    assert len({r["peak_force_n"] for r in one}) > 1 and any(abs(r["last_grip"]) < 1 for r in one)
     assert [r["seed"] for r in one] == [7_000_000 + i for i in range(4)]
     expert = [run_trials("peg", "expert", 5, False, parallel=n) for n in (1, 3)]
     assert expert[0] == expert[1] and len({r["steps"] for r in expert[0]}) > 1
 
 
-def test_a_batched_plan_equals_planning_alone():
+def test_ten_trials_planned_together_get_what_each_gets_alone():
+    """Batched evaluation is exact: ten trials in one call, with one- and two-block windows,
+    get bit for bit the chunk each gets alone (the CPU's small-row GEMM kernels and oneDNN's
+    convolutions would otherwise round by batch size)."""
     from eval import WAMPolicy, plan_together
 
     cfg = Config.preset("tiny")
-    model = _perturb(TactileWAM(cfg), scale=0.3).eval()
-    batch = example_batch(cfg, batch_size=3)
+    model = _perturb(TactileWAM(cfg), scale=0.05).eval()  # 0.3 would clamp every action to +-1
+    batch = example_batch(cfg, batch_size=10)
 
-    def policies(n_obs):
+    def policies():
         out = []
-        for i in range(3):
-            p = WAMPolicy(model, "insert the peg", execute=3)
-            p.reset(100 + i)
-            for s in range(n_obs[i]):
+        for i in range(10):
+            p = WAMPolicy(model, "insert the peg", execute=4)
+            p.reset(200 + i)
+            for s in range(1 + 5 * (i % 2)):
                 img = batch["video"][i, min(s, cfg.frames - 1)].permute(1, 2, 0).numpy()
-                p.observe({"rgb": img, "tactile": img, "state": np.zeros(8, np.float32)})
+                state = np.full(8, 0.1 * i, np.float32)
+                p.observe({"rgb": img, "tactile": img[::-1].copy(), "state": state})
             out.append(p)
         return out
 
-    n_obs = [1, 6, 6]  # windows of one and of two blocks share the call
-    together, alone = policies(n_obs), policies(n_obs)
+    together, alone = policies(), policies()
     plan_together(together)
     for p in alone:
         plan_together([p])
+    chunks = np.array([p.queue for p in together])
+    assert (np.abs(chunks) < 1).mean() > 0.5  # the comparison is not of clamped values
     for a, b in zip(together, alone):
-        assert len(a.queue) == 3
         assert all(np.array_equal(x, y) for x, y in zip(a.queue, b.queue))
+        assert a.bias == b.bias
 
 
 @pytest.mark.parametrize("wrapper, port", [("ddp", 29533), ("fsdp", 29534)])
