@@ -287,6 +287,42 @@ def _gel_pixels(depth, shear_px, height, width):
 
 
 # ----------------------------------------------------------------------------- environment
+class Views:
+    """An env's camera renderer: mujoco.Renderer's steps (update the scene, render offscreen,
+    read the pixels, flip them), but on one GL context per process. Setting up rendering in
+    a fresh context costs about 0.2 s, in the shared one 3 ms, which is what ten envs side
+    by side in an evaluation (or a test suite's hundreds) pay. The pixels are the same."""
+
+    _gl = None  # the process's offscreen GL context, made on first use
+
+    def __init__(self, model, height, width):
+        if Views._gl is None:
+            Views._gl = mujoco.GLContext(width, height)
+        Views._gl.make_current()
+        self.model, self.shape = model, (height, width, 3)
+        self.scene = mujoco.MjvScene(model, maxgeom=10000)
+        self.option = mujoco.MjvOption()
+        self.context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        self.rect = mujoco.MjrRect(0, 0, width, height)
+
+    def render(self, data, camera: str) -> np.ndarray:
+        cam = mujoco.MjvCamera()
+        cam.type, cam.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, self.model.camera(camera).id
+        mujoco.mjv_updateScene(self.model, data, self.option, None, cam,
+                               mujoco.mjtCatBit.mjCAT_ALL, self.scene)
+        Views._gl.make_current()  # another renderer may have made its own context current
+        # Each env has its own framebuffer in the shared context: bind this one.
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.context)
+        mujoco.mjr_render(self.rect, self.scene, self.context)
+        out = np.empty(self.shape, dtype=np.uint8)
+        mujoco.mjr_readPixels(out, None, self.rect, self.context)
+        return np.flipud(out)
+
+    def close(self):
+        Views._gl.make_current()
+        self.context.free()
+
+
 class TactileEnv(gymnasium.Env):
     """A Gymnasium env of one task (see module docstring for spaces and units).
 
@@ -519,12 +555,9 @@ class TactileEnv(gymnasium.Env):
     def render_rgb(self, noise=True):
         h, w = self.rgb_size
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, h, w // 2)
-        views = []
-        for cam in ("front", "wrist"):
-            self._renderer.update_scene(self.data, camera=cam)
-            views.append(self._renderer.render())
-        rgb = np.concatenate(views, axis=1)
+            self._renderer = Views(self.model, h, w // 2)
+        rgb = np.concatenate([self._renderer.render(self.data, cam) for cam in ("front", "wrist")],
+                             axis=1)
         if self.dim and noise:  # sensor noise of a dark exposure
             noise = self.rng.normal(0.0, 8.0, rgb.shape)
             rgb = np.clip(rgb + noise, 0, 255).astype(np.uint8)

@@ -1289,6 +1289,25 @@ def test_gymnasium_make_replays_a_seed_bit_for_bit():
     assert env.unwrapped.dim and env.unwrapped.max_steps == 3
 
 
+def test_shared_gl_context_renders_what_mujocos_renderer_renders():
+    import mujoco
+
+    envs_ = [envs.make(name) for name in ("peg", "sort", "peg")]  # three envs share the context
+    rng = np.random.default_rng(0)
+    for env in envs_:
+        h, w = env.rgb_size
+        reference = mujoco.Renderer(env.model, h, w // 2)  # its own context, made current
+        for _ in range(5):
+            env.step(rng.uniform(-1, 1, 7))
+            views = []
+            for cam in ("front", "wrist"):
+                reference.update_scene(env.data, camera=cam)
+                views.append(reference.render())
+            np.testing.assert_array_equal(env.render_rgb(noise=False), np.concatenate(views, 1))
+        reference.close()
+        env.close()
+
+
 def test_bad_actions_name_what_was_expected_and_change_nothing():
     import gymnasium
 
