@@ -4,6 +4,7 @@
     python bench.py model --rounds 5           #   against d0995ee (and d08e8ba) side by side
     python bench.py table  [--seeds 50]        # expert / tactile-blind success per task
     python bench.py env-speed [--steps 300]    # control steps/s, tiny and 320x160
+    python bench.py eval-speed [--ckpt C] [--trials 50]   # closed-loop trials: lockstep or not
     python bench.py random [--episodes 1000]   # random actions: NaN, warnings, forces
     python bench.py collect --task peg [--episodes 100]   # demo collection time
     python bench.py video --task peg [--out media]        # MP4, PNG strip, contact PNG
@@ -257,6 +258,36 @@ def speed(steps):
                     env.reset(seed=i)
             rate = steps / (time.perf_counter() - t0)
             print(f"{name:8s} rgb+tactile {size[0]}x{size[1]}: {rate:6.0f} steps/s")
+
+
+def eval_speed(ckpt_path, trials, threads):
+    """Seconds for `trials` closed-loop trials one at a time and in lockstep (10, then all at
+    once), with the outcomes compared: batched calls must give every trial what it gets alone."""
+    import eval as evaluation
+    from tactile_wam import load_checkpoint, model_from_checkpoint
+
+    torch.set_num_threads(threads)
+    ckpt_path = ckpt_path or evaluation.newest_checkpoint("peg")
+    if ckpt_path is None:
+        raise SystemExit("eval-speed needs a checkpoint: pass --ckpt, or run train.py --tiny")
+    ckpt = load_checkpoint(ckpt_path)
+    model, task = model_from_checkpoint(ckpt, "raw"), ckpt["tasks"][0]
+    t = time.perf_counter()
+    for env in [envs.make(task, rgb_size=model.cfg.image_size) for _ in range(10)]:
+        env.close()
+    print(f"{ckpt_path} ({task}), {threads} thread(s), load average {os.getloadavg()[0]:.1f}; "
+          f"10 envs made in {time.perf_counter() - t:.2f} s")
+    runs = {}
+    for parallel in (1, 10, trials):
+        t = time.perf_counter()
+        runs[parallel] = evaluation.run_trials(task, "model", trials, False, model,
+                                               size=model.cfg.image_size, parallel=parallel)
+        wins = sum(r["success"] for r in runs[parallel])
+        print(f"{trials} trials, parallel {parallel:3d}: {time.perf_counter() - t:6.1f} s, "
+              f"{wins}/{trials} successes")
+    same = sum(a == b for a, b in zip(runs[1], runs[trials]))
+    print(f"trials identical in every field at parallel 1, 10 and {trials}: {same}/{trials}"
+          f"{'' if runs[1] == runs[10] else ' (parallel 10 differs)'}")
 
 
 def random_episodes(episodes, tasks=None) -> dict:
@@ -535,14 +566,14 @@ def pictures(task, out, seed=0, columns=6):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("command", nargs="?", default="model",
-                   choices=("model", "table", "env-speed", "random", "collect", "video",
-                            "certificate", "worker"))
+                   choices=("model", "table", "env-speed", "eval-speed", "random", "collect",
+                            "video", "certificate", "worker"))
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--worker", default="step", choices=("step", "policy-cached", "policy-plain"),
                    help=argparse.SUPPRESS)
     p.add_argument("--code", help=argparse.SUPPRESS)
-    p.add_argument("--threads", type=int, default=1, help=argparse.SUPPRESS)
+    p.add_argument("--threads", type=int, default=1, help="eval-speed: torch threads")
     p.add_argument("--variant", default="full", help=argparse.SUPPRESS)
     p.add_argument("--block", type=int, default=1, help=argparse.SUPPRESS)
     p.add_argument("--warmup", type=int, default=3, help=argparse.SUPPRESS)
@@ -554,6 +585,8 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--out", default="media")
+    p.add_argument("--ckpt", help="eval-speed: the checkpoint (default: the newest on peg)")
+    p.add_argument("--trials", type=int, default=50)
     p.add_argument("--latents", metavar="CKPT",
                    help="certificate: also probe the VAE latents of this checkpoint; {task} "
                         "in the path becomes each task (runs/rep-{task}-full-s42/ckpt.pt)")
@@ -566,6 +599,8 @@ def main(argv=None):
         success_table(a.seeds)
     elif a.command == "env-speed":
         speed(a.steps)
+    elif a.command == "eval-speed":
+        eval_speed(a.ckpt, a.trials, a.threads)
     elif a.command == "random":
         random_episodes(a.episodes or 1000, a.tasks.split(",") if a.tasks else None)
     elif a.command == "certificate":
