@@ -245,7 +245,7 @@ class StepPolicy:
 
 def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execute=None,
                steps=None, video_path=None, size=(32, 64), seed_base=EVAL_SEED_BASE,
-               parallel: int = 10, noise_scale: float = 1.0) -> list:
+               parallel: int = 50, noise_scale: float = 1.0) -> list:
     """Run `trials` episodes on seeds seed_base + i; returns per-trial outcome dicts.
 
     `parallel` environments run in lockstep; at each control step every model trial that must
@@ -343,8 +343,10 @@ def main(argv=None):
                    help="raw weights or their EMA; raw won on the validation seeds (README)")
     p.add_argument("--out", help="JSON path (default: beside the checkpoint, or runs/)")
     p.add_argument("--no-video", action="store_true")
-    p.add_argument("--parallel", type=int, default=10,
-                   help="environments run in lockstep, one batched model call per step")
+    p.add_argument("--parallel", type=int, default=50,
+                   help="environments run in lockstep, one batched model call per step; every "
+                        "trial's outcome is the same at any value (50 trials: 11 s and 1.4 GB "
+                        "at 50, 16 s and 0.6 GB at 10, 32 s one at a time, 2 threads)")
     p.add_argument("--validation", action="store_true",
                    help=f"seeds {VALIDATION_SEED_BASE} + i instead of the evaluation seeds")
     args = p.parse_args(argv)
