@@ -488,6 +488,8 @@ class SearchTask(PickTask):
     def imprint_offset(self, env):
         """Where the box's centre is along the pads (hand x, m), from the imprint's edges."""
         touched = (env.depth_maps() > 0).any(axis=(0, 1))  # (TAXELS,) columns along hand x
+        if not touched.any():  # the noisy grasp missed the box: no edge to read, stay central
+            return 0.0
         u = (np.arange(TAXELS) + 0.5) / TAXELS * 2 * PAD_HALF_M - PAD_HALF_M
         lo, hi = u[touched].min(), u[touched].max()
         if lo > u[0]:  # the box's -x edge is on the pad

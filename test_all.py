@@ -1308,6 +1308,14 @@ def test_shared_gl_context_renders_what_mujocos_renderer_renders():
         env.close()
 
 
+def test_search_expert_reads_no_edge_when_its_grasp_touched_nothing():
+    # Executed-action noise can make the first grasp miss the box (seed 43's demos hit it).
+    env = envs.make("search", **SMALL)
+    env.reset(seed=0)
+    assert not (env.depth_maps() > 0).any()  # open fingers above the line: nothing touched
+    assert env.task.imprint_offset(env) == 0.0
+
+
 def test_bad_actions_name_what_was_expected_and_change_nothing():
     import gymnasium
 
