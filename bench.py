@@ -285,9 +285,8 @@ def eval_speed(ckpt_path, trials, threads):
         wins = sum(r["success"] for r in runs[parallel])
         print(f"{trials} trials, parallel {parallel:3d}: {time.perf_counter() - t:6.1f} s, "
               f"{wins}/{trials} successes")
-    same = sum(a == b for a, b in zip(runs[1], runs[trials]))
-    print(f"trials identical in every field at parallel 1, 10 and {trials}: {same}/{trials}"
-          f"{'' if runs[1] == runs[10] else ' (parallel 10 differs)'}")
+    same = sum(a == b == c for a, b, c in zip(runs[1], runs[10], runs[trials]))
+    print(f"trials identical in every field at parallel 1, 10 and {trials}: {same}/{trials}")
 
 
 def random_episodes(episodes, tasks=None) -> dict:

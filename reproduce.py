@@ -252,6 +252,8 @@ def grip_events(made, change, ok):
             out[name] = {"events": int(event.sum()),
                          "share_made": round(float(made[event].mean()), 3)}
     return out
+
+
 OFFLINE_SEED = 4242  # collection seed of the held-out demos (train.py's default is 42)
 
 

@@ -527,7 +527,7 @@ class Linear(nn.Linear):
     """
 
     def forward(self, x):
-        rows = x.numel() // x.shape[-1] if x.shape[-1] else 0
+        rows = math.prod(x.shape[:-1])
         if x.device.type != "cpu" or rows >= GEMM_MIN_ROWS or rows == 0:
             return super().forward(x)
         padded = F.pad(x.reshape(rows, x.shape[-1]), (0, 0, 0, GEMM_MIN_ROWS - rows))

@@ -1220,6 +1220,7 @@ def test_ten_trials_planned_together_get_what_each_gets_alone():
     chunks = np.array([p.queue for p in together])
     assert (np.abs(chunks) < 1).mean() > 0.5  # the comparison is not of clamped values
     for a, b in zip(together, alone):
+        assert len(a.queue) == 4
         assert all(np.array_equal(x, y) for x, y in zip(a.queue, b.queue))
         assert a.bias == b.bias
 
