@@ -261,32 +261,40 @@ def speed(steps):
 
 
 def eval_speed(ckpt_path, trials, threads):
-    """Seconds for `trials` closed-loop trials one at a time and in lockstep (10, then all at
-    once), with the outcomes compared: batched calls must give every trial what it gets alone."""
+    """Seconds for `trials` closed-loop trials: in worker processes (one per core, lockstep),
+    then in this process one at a time and in lockstep (10, then all at once) on `threads`
+    threads, with the outcomes compared: every arrangement must give each trial what it gets
+    alone."""
     import eval as evaluation
     from tactile_wam import load_checkpoint, model_from_checkpoint
 
-    torch.set_num_threads(threads)
     ckpt_path = ckpt_path or evaluation.newest_checkpoint("peg")
     if ckpt_path is None:
         raise SystemExit("eval-speed needs a checkpoint: pass --ckpt, or run train.py --tiny")
     ckpt = load_checkpoint(ckpt_path)
     model, task = model_from_checkpoint(ckpt, "raw"), ckpt["tasks"][0]
+    cores = len(os.sched_getaffinity(0))
+    print(f"{ckpt_path} ({task}), load average {os.getloadavg()[0]:.1f}")
+    runs = {}
+    # Workers first: they fork from a process that has not rendered yet (see eval.in_processes).
+    for workers, parallel in ((cores, trials), (1, 1), (1, 10), (1, trials)):
+        torch.set_num_threads(1 if workers > 1 else threads)
+        t = time.perf_counter()
+        runs[workers, parallel] = evaluation.run_trials(
+            task, "model", trials, False, model, size=model.cfg.image_size, parallel=parallel,
+            workers=workers)
+        wins = sum(r["success"] for r in runs[workers, parallel])
+        how = (f"{workers} workers of 1 thread" if workers > 1 else
+               f"1 process of {threads} thread{'s' * (threads > 1)}")
+        print(f"{trials} trials, parallel {parallel:3d}, {how}: "
+              f"{time.perf_counter() - t:6.1f} s, {wins}/{trials} successes")
     t = time.perf_counter()
     for env in [envs.make(task, rgb_size=model.cfg.image_size) for _ in range(10)]:
         env.close()
-    print(f"{ckpt_path} ({task}), {threads} thread(s), load average {os.getloadavg()[0]:.1f}; "
-          f"10 envs made in {time.perf_counter() - t:.2f} s")
-    runs = {}
-    for parallel in (1, 10, trials):
-        t = time.perf_counter()
-        runs[parallel] = evaluation.run_trials(task, "model", trials, False, model,
-                                               size=model.cfg.image_size, parallel=parallel)
-        wins = sum(r["success"] for r in runs[parallel])
-        print(f"{trials} trials, parallel {parallel:3d}: {time.perf_counter() - t:6.1f} s, "
-              f"{wins}/{trials} successes")
-    same = sum(a == b == c for a, b, c in zip(runs[1], runs[10], runs[trials]))
-    print(f"trials identical in every field at parallel 1, 10 and {trials}: {same}/{trials}")
+    print(f"10 more envs made in {time.perf_counter() - t:.2f} s")
+    first = runs[cores, trials]
+    same = sum(all(run[i] == first[i] for run in runs.values()) for i in range(trials))
+    print(f"trials identical in every field in all {len(runs)} arrangements: {same}/{trials}")
 
 
 def random_episodes(episodes, tasks=None) -> dict:
@@ -572,7 +580,8 @@ def main(argv=None):
     p.add_argument("--worker", default="step", choices=("step", "policy-cached", "policy-plain"),
                    help=argparse.SUPPRESS)
     p.add_argument("--code", help=argparse.SUPPRESS)
-    p.add_argument("--threads", type=int, default=1, help="eval-speed: torch threads")
+    p.add_argument("--threads", type=int, default=1,
+                   help="eval-speed: torch threads of the single-process arrangements")
     p.add_argument("--variant", default="full", help=argparse.SUPPRESS)
     p.add_argument("--block", type=int, default=1, help=argparse.SUPPRESS)
     p.add_argument("--warmup", type=int, default=3, help=argparse.SUPPRESS)

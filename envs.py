@@ -43,6 +43,10 @@ import operator
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede the mujoco import
+# Mesa's software rasterizer (llvmpipe, the headless fallback) renders a 32x32 view faster on
+# the calling thread than by handing its few tiles to worker threads (514 against 367 steps/s),
+# with the same pixels; it must be set before the first GL context.
+os.environ.setdefault("LP_NUM_THREADS", "0")
 
 import cv2
 import gymnasium
@@ -288,39 +292,43 @@ def _gel_pixels(depth, shear_px, height, width):
 
 # ----------------------------------------------------------------------------- environment
 class Views:
-    """An env's camera renderer: mujoco.Renderer's steps (update the scene, render offscreen,
-    read the pixels, flip them), but on one GL context per process. Setting up rendering in
-    a fresh context costs about 0.2 s, in the shared one 3 ms, which is what ten envs side
-    by side in an evaluation (or a test suite's hundreds) pay. The pixels are the same."""
+    """The camera renderer of every env of one scene XML in this process: mujoco.Renderer's
+    steps (update the scene, render offscreen, read the pixels, flip them) on one GL context
+    per process, with one MjvScene and MjrContext per scene. Setting them up costs about 0.2 s
+    in a fresh GL context and 25-30 ms in the shared one (mostly the scene's 10000 geom
+    slots), which fifty envs side by side in an evaluation (or a test suite's hundreds) would
+    pay each. Every render is read back before the next one starts, so envs sharing them get
+    the pixels mujoco.Renderer gives (tested)."""
 
     _gl = None  # the process's offscreen GL context, made on first use
+    _shared = {}  # scene XML -> its Views
+
+    @classmethod
+    def of(cls, xml, model, height, width):
+        if xml not in cls._shared:
+            cls._shared[xml] = cls(model, height, width)
+        return cls._shared[xml]
 
     def __init__(self, model, height, width):
         if Views._gl is None:
             Views._gl = mujoco.GLContext(width, height)
         Views._gl.make_current()
-        self.model, self.shape = model, (height, width, 3)
         self.scene = mujoco.MjvScene(model, maxgeom=10000)
         self.option = mujoco.MjvOption()
         self.context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
-        self.rect = mujoco.MjrRect(0, 0, width, height)
 
-    def render(self, data, camera: str) -> np.ndarray:
+    def render(self, model, data, camera: str, height: int, width: int) -> np.ndarray:
         cam = mujoco.MjvCamera()
-        cam.type, cam.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, self.model.camera(camera).id
-        mujoco.mjv_updateScene(self.model, data, self.option, None, cam,
-                               mujoco.mjtCatBit.mjCAT_ALL, self.scene)
+        cam.type, cam.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, model.camera(camera).id
+        mujoco.mjv_updateScene(model, data, self.option, None, cam, mujoco.mjtCatBit.mjCAT_ALL,
+                               self.scene)
         Views._gl.make_current()  # another renderer may have made its own context current
-        # Each env has its own framebuffer in the shared context: bind this one.
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.context)
-        mujoco.mjr_render(self.rect, self.scene, self.context)
-        out = np.empty(self.shape, dtype=np.uint8)
-        mujoco.mjr_readPixels(out, None, self.rect, self.context)
+        rect = mujoco.MjrRect(0, 0, width, height)
+        mujoco.mjr_render(rect, self.scene, self.context)
+        out = np.empty((height, width, 3), dtype=np.uint8)
+        mujoco.mjr_readPixels(out, None, rect, self.context)
         return np.flipud(out)
-
-    def close(self):
-        Views._gl.make_current()
-        self.context.free()
 
 
 class TactileEnv(gymnasium.Env):
@@ -344,7 +352,8 @@ class TactileEnv(gymnasium.Env):
         self.dim = dim or task.always_dim
         self.rgb_size, self.tactile_size = tuple(rgb_size), tuple(tactile_size)
         self.render_mode = render_mode
-        self.model = mujoco.MjModel.from_xml_string(scene_xml(task.objects_xml(), self.dim))
+        self._xml = scene_xml(task.objects_xml(), self.dim)
+        self.model = mujoco.MjModel.from_xml_string(self._xml)
         self.data = mujoco.MjData(self.model)
         self.instruction = task.instruction
         self.action_dim = ACTION_DIM
@@ -353,7 +362,6 @@ class TactileEnv(gymnasium.Env):
         self.state_mask = STATE_MASK.copy()
         self.max_steps = max_steps or task.max_steps
         self.control_hz = CONTROL_HZ
-        self._renderer = None
         self._pads = [self._pad_layout(side) for side in ("left", "right")]
         self._qadr = {j: self.model.joint(j).qposadr[0] for j in GRIPPER_JOINTS}
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
@@ -554,10 +562,9 @@ class TactileEnv(gymnasium.Env):
 
     def render_rgb(self, noise=True):
         h, w = self.rgb_size
-        if self._renderer is None:
-            self._renderer = Views(self.model, h, w // 2)
-        rgb = np.concatenate([self._renderer.render(self.data, cam) for cam in ("front", "wrist")],
-                             axis=1)
+        views = Views.of(self._xml, self.model, h, w // 2)
+        rgb = np.concatenate([views.render(self.model, self.data, cam, h, w // 2)
+                              for cam in ("front", "wrist")], axis=1)
         if self.dim and noise:  # sensor noise of a dark exposure
             noise = self.rng.normal(0.0, 8.0, rgb.shape)
             rgb = np.clip(rgb + noise, 0, 255).astype(np.uint8)
@@ -585,11 +592,6 @@ class TactileEnv(gymnasium.Env):
         height = round(tactile.shape[0] * rgb.shape[1] / tactile.shape[1])
         tactile = cv2.resize(tactile, (rgb.shape[1], height), interpolation=cv2.INTER_NEAREST)
         return np.concatenate([rgb, tactile])
-
-    def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
 
     # -- helpers for tasks and experts ----------------------------------------------------------
     def set_gripper(self, xyz, yaw=0.0, pitch=0.0, opening=OPEN_MAX_M):

@@ -245,7 +245,7 @@ class StepPolicy:
 
 def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execute=None,
                steps=None, video_path=None, size=(32, 64), seed_base=EVAL_SEED_BASE,
-               parallel: int = 50, noise_scale: float = 1.0) -> list:
+               parallel: int = 50, noise_scale: float = 1.0, workers: int = 1) -> list:
     """Run `trials` episodes on seeds seed_base + i; returns per-trial outcome dicts.
 
     `parallel` environments run in lockstep; at each control step every model trial that must
@@ -254,17 +254,94 @@ def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execu
     each row bit for bit what it gives alone (`tactile_wam.Linear`, `without_onednn`), so every
     trial's outcome, forces and end pose equal those of running the trials one at a time
     (tested; 20 of 20 trained `lift` trials identical in every field).
+
+    `workers` > 1 deals the trials out (trial i to worker i mod workers) to that many processes
+    of one torch thread each, which share `parallel` between them: the envs step on every core
+    while the model plans, and the outcomes stay those of one process (tested).
     """
+    args = (task, policy, dim, model, execute, steps, video_path, size, seed_base, noise_scale)
+    workers = max(1, min(workers, trials))
+    bar = tqdm(total=trials, desc=f"eval {task} {policy}", leave=False)
+    if workers == 1:
+        results, records = lockstep(list(range(trials)), parallel, *args, done=bar.update)
+    else:
+        results, records = in_processes(workers, trials, parallel, args, bar)
+    bar.close()
+    if records:
+        import plots
+
+        plots.contact_timeline(records, video_path.replace(".mp4", "-contact.png"),
+                               f"{task}: {policy}, seed {seed_base}")
+    return [results[i] for i in range(trials)]
+
+
+def in_processes(workers: int, trials: int, parallel: int, args: tuple, bar) -> tuple:
+    """`lockstep` over shards of the trials in `workers` processes: forked, unless this process
+    already renders (a GL context's threads do not survive a fork), then spawned."""
+    import multiprocessing
+    from queue import Empty
+
+    import envs
+
+    ctx = multiprocessing.get_context("fork" if envs.Views._gl is None else "spawn")
+    messages = ctx.Queue()
+    share = -(-parallel // workers)
+    procs = [ctx.Process(target=shard, daemon=True,
+                         args=(messages, list(range(w, trials, workers)), share, args))
+             for w in range(workers)]
+    results, records, finished = {}, [], 0
+    try:
+        for proc in procs:
+            proc.start()
+        while finished < workers:
+            try:
+                kind, payload = messages.get(timeout=5)
+            except Empty:  # make sure no worker died without a word
+                if any(p.exitcode not in (None, 0) for p in procs):
+                    raise RuntimeError("an evaluation worker died; see its output above")
+                continue
+            if kind == "error":
+                raise RuntimeError(f"an evaluation worker failed:\n{payload}")
+            if kind == "done":
+                bar.update()
+            else:
+                results.update(payload[0])
+                records += payload[1]
+                finished += 1
+    finally:
+        for proc in procs:
+            if proc.is_alive() and finished < workers:
+                proc.terminate()
+            proc.join()
+    return results, records
+
+
+def shard(queue, indices: list, parallel: int, args: tuple):
+    """A worker process: its trials in lockstep on one thread, reported through `queue`."""
+    torch.set_num_threads(1)
+    try:
+        out = lockstep(indices, parallel, *args, done=lambda: queue.put(("done", None)))
+    except BaseException:
+        import traceback
+
+        queue.put(("error", traceback.format_exc()))
+        raise
+    queue.put(("result", out))
+
+
+def lockstep(indices: list, parallel: int, task, policy, dim, model, execute, steps, video_path,
+             size, seed_base, noise_scale, done) -> tuple:
+    """The trials `indices` in `parallel` envs stepped side by side (see run_trials): returns
+    ({i: outcome}, the contact records of trial 0 when it is among them and filmed)."""
     import cv2
 
     import envs
 
     slots = [envs.make(task, dim=dim, rgb_size=size, tactile_size=size)
-             for _ in range(max(1, min(parallel, trials)))]
+             for _ in range(max(1, min(parallel, len(indices))))]
     instruction = slots[0].instruction
     results, writer, records = {}, None, []
-    queue, active = list(range(trials)), []
-    bar = tqdm(total=trials, desc=f"eval {task} {policy}", leave=False)
+    queue, active = list(indices), []
 
     def start(env):
         i = queue.pop(0)
@@ -309,21 +386,15 @@ def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execu
                 results[trial["i"]] = {"seed": seed_base + trial["i"],
                                        "success": bool(info["success"]), "steps": trial["t"],
                                        **ending(trial["env"], action)}
-                bar.update(1)
+                done()
                 active.remove(trial)
                 if queue:
                     active.append(start(trial["env"]))
-    bar.close()
     if writer is not None:
         writer.release()
-    if records:
-        import plots
-
-        plots.contact_timeline(records, video_path.replace(".mp4", "-contact.png"),
-                               f"{task}: {policy}, seed {seed_base}")
     for env in slots:
         env.close()
-    return [results[i] for i in range(trials)]
+    return results, records
 
 
 def main(argv=None):
@@ -344,9 +415,11 @@ def main(argv=None):
     p.add_argument("--out", help="JSON path (default: beside the checkpoint, or runs/)")
     p.add_argument("--no-video", action="store_true")
     p.add_argument("--parallel", type=int, default=50,
-                   help="environments run in lockstep, one batched model call per step; every "
-                        "trial's outcome is the same at any value (50 trials: 11 s and 1.4 GB "
-                        "at 50, 16 s and 0.6 GB at 10, 32 s one at a time, 2 threads)")
+                   help="environments run in lockstep, one batched model call per step, "
+                        "shared by the workers; every trial's outcome is the same at any value")
+    p.add_argument("--workers", type=int, default=len(os.sched_getaffinity(0)),
+                   help="processes of one thread each, the trials dealt out between them "
+                        "(default: one per core); outcomes are the same at any value")
     p.add_argument("--validation", action="store_true",
                    help=f"seeds {VALIDATION_SEED_BASE} + i instead of the evaluation seeds")
     args = p.parse_args(argv)
@@ -355,7 +428,10 @@ def main(argv=None):
     if args.task not in envs.TASKS:
         raise ValueError(f"--task {args.task!r} is unknown; valid tasks: "
                          f"{', '.join(sorted(envs.TASKS))}")
-    # A policy call is a batch of one: overhead-bound, and more threads only contend.
+    if args.workers < 1 or args.parallel < 1:
+        raise ValueError(f"--workers and --parallel must be >= 1, got {args.workers} and "
+                         f"{args.parallel}")
+    # Batched calls of a few trials are overhead-bound: a process per core beats threads.
     torch.set_num_threads(1)
 
     model, out_dir, size, name = None, RUN_DIR, (32, 64), args.policy
@@ -384,7 +460,8 @@ def main(argv=None):
     video = None if args.no_video else os.path.join(out_dir, f"rollout-{suffix}.mp4")
     os.makedirs(out_dir, exist_ok=True)
     results = run_trials(args.task, args.policy, args.trials, args.dim, model, args.execute,
-                         args.steps, video, size, seed_base, args.parallel, args.noise_scale)
+                         args.steps, video, size, seed_base, args.parallel, args.noise_scale,
+                         args.workers)
     k, n = sum(r["success"] for r in results), len(results)
     lo, hi = wilson(k, n)
     line = f"{args.task}: {k}/{n} ({100 * k / n:.0f}%, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%)"

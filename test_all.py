@@ -1191,6 +1191,33 @@ def test_lockstep_evaluation_matches_one_trial_at_a_time():
     assert expert[0] == expert[1] and len({r["steps"] for r in expert[0]}) > 1
 
 
+def test_evaluation_workers_get_what_one_process_gets(tmp_path):
+    """Trials dealt out to worker processes end as in one process: spawned workers here (this
+    process has rendered, and a GL context does not survive a fork), forked ones from a fresh
+    process, as in eval.py."""
+    import subprocess
+    import sys
+
+    from eval import run_trials
+
+    torch.manual_seed(0)
+    model = _perturb(TactileWAM(Config.preset("tiny")), scale=0.05).eval()
+    kwargs = {"execute": 2, "steps": 2, "parallel": 3}
+    one = run_trials("peg", "model", 5, False, model, **kwargs)
+    assert envs.Views._gl is not None
+    assert run_trials("peg", "model", 5, False, model, workers=2, **kwargs) == one
+    torch.save(model, tmp_path / "model.pt")
+    script = ("import json, sys, torch, envs, eval\n"
+              f"model = torch.load({str(tmp_path / 'model.pt')!r}, weights_only=False)\n"
+              f"out = eval.run_trials('peg', 'model', 5, False, model, workers=2, **{kwargs!r})\n"
+              "assert envs.Views._gl is None  # the workers rendered, forked\n"
+              "print(json.dumps(out))")
+    root = os.path.dirname(os.path.abspath(__file__))
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         check=True, timeout=300, cwd=root)
+    assert json.loads(out.stdout.splitlines()[-1]) == one
+
+
 def test_ten_trials_planned_together_get_what_each_gets_alone():
     """Batched evaluation is exact: ten trials in one call, with one- and two-block windows,
     get bit for bit the chunk each gets alone (the CPU's small-row GEMM kernels and oneDNN's
