@@ -7,6 +7,8 @@
 The model policy predicts a block (video, touch, action chunk), executes the chunk (or its first
 --execute actions) and replans, with the clean past of its window as context (paper Sec. 5).
 Writes a JSON of per-trial outcomes and an MP4 of the first rollout next to the checkpoint.
+The trials run in one worker process per core, their envs in lockstep with one batched model
+call per replanning step; every trial ends as it would alone (about 7 s for 50 on 2 cores).
 """
 
 import argparse
