@@ -654,13 +654,16 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
         by.setdefault((r["task"], r["variant"]), {})[r["seed"]] = np.array(r["eval"], bool)
     tasks = list(dict.fromkeys(r["task"] for r in records))
     variants = [v for v in VARIANT_ORDER if any(v == r["variant"] for r in records)]
-    complete = [t for t in tasks if all((t, v) in by for v in variants)]
+    # The suite sums the tasks with the whole ladder (the first tier's variants that ran); a
+    # variant outside it (force_only, bias_only) gets a suite cell only where it ran on all.
+    ladder = [v for v in TIERS[0] if v in variants]
+    complete = [t for t in tasks if all((t, v) in by for v in ladder)]
     lines = ["# Results: the paper's ablations at tiny scale",
              "",
              f"Written by `python reproduce.py report` from {len(records)} finished runs under "
              f"`{root}/`. Success on {len(records[0]['eval'])} evaluation seeds per run (95 % "
              f"Wilson interval over all trials of a cell); `n` counts training seeds. The suite "
-             f"row sums the tasks where every variant has finished a run: "
+             f"row sums the tasks where {', '.join(ladder)} have each finished a run: "
              f"{', '.join(complete) or 'none yet'}.",
              "", "| task | " + " | ".join(variants) + " |",
              "|---|" + "---|" * len(variants)]
@@ -669,6 +672,9 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
         cells = []
         for v in variants:
             if task == "suite":  # over the tasks where every variant has a finished run
+                if not complete or not all((t, v) in by for t in complete):
+                    cells.append("-")
+                    continue
                 runs = [x for t in complete for x in by[(t, v)].values()]
             else:
                 runs = list(by.get((task, v), {}).values())

@@ -1560,6 +1560,7 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
     assert records["full"]["reliance"]["noise"] > 0
     text = (workdir / "RESULTS.md").read_text()
     assert "| full - rgb | peg |" in text and "| **suite** |" in text
+    assert "| **suite** | -" not in text  # peg has the whole (two-variant) ladder
     assert "VideoClean agreement on `peg`" in text and "| full | rgb |" in text
     assert "Pixel-contact misalignment: 40 consecutive frame pairs" in text
     _png(workdir / "res" / "success.png")
