@@ -277,7 +277,8 @@ def eval_speed(ckpt_path, trials, threads):
     print(f"{ckpt_path} ({task}), load average {os.getloadavg()[0]:.1f}")
     runs = {}
     # Workers first: they fork from a process that has not rendered yet (see eval.in_processes).
-    for workers, parallel in ((cores, trials), (1, 1), (1, 10), (1, trials)):
+    arms = [(cores, trials)] * (cores > 1) + [(1, 1), (1, 10), (1, trials)]
+    for workers, parallel in arms:
         torch.set_num_threads(1 if workers > 1 else threads)
         t = time.perf_counter()
         runs[workers, parallel] = evaluation.run_trials(
@@ -292,7 +293,7 @@ def eval_speed(ckpt_path, trials, threads):
     for env in [envs.make(task, rgb_size=model.cfg.image_size) for _ in range(10)]:
         env.close()
     print(f"10 more envs made in {time.perf_counter() - t:.2f} s")
-    first = runs[cores, trials]
+    first = runs[arms[0]]
     same = sum(all(run[i] == first[i] for run in runs.values()) for i in range(trials))
     print(f"trials identical in every field in all {len(runs)} arrangements: {same}/{trials}")
 

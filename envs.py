@@ -44,7 +44,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede the mujoco import
 # Mesa's software rasterizer (llvmpipe, the headless fallback) renders a 32x32 view faster on
-# the calling thread than by handing its few tiles to worker threads (514 against 367 steps/s),
+# the calling thread than by handing its few tiles to worker threads (x1.6-1.9 env steps/s),
 # with the same pixels; it must be set before the first GL context.
 os.environ.setdefault("LP_NUM_THREADS", "0")
 
@@ -298,26 +298,32 @@ class Views:
     in a fresh GL context and 25-30 ms in the shared one (mostly the scene's 10000 geom
     slots), which fifty envs side by side in an evaluation (or a test suite's hundreds) would
     pay each. Every render is read back before the next one starts, so envs sharing them get
-    the pixels mujoco.Renderer gives (tested)."""
+    the pixels mujoco.Renderer gives (tested). The context holds the first model's meshes and
+    textures: tasks change bodies, masses and lights per episode, which the scene reads from
+    each env's own model, never those assets."""
 
     _gl = None  # the process's offscreen GL context, made on first use
     _shared = {}  # scene XML -> its Views
 
     @classmethod
-    def of(cls, xml, model, height, width):
+    def of(cls, xml, model):
         if xml not in cls._shared:
-            cls._shared[xml] = cls(model, height, width)
+            cls._shared[xml] = cls(model)
         return cls._shared[xml]
 
-    def __init__(self, model, height, width):
+    def __init__(self, model):
         if Views._gl is None:
-            Views._gl = mujoco.GLContext(width, height)
+            Views._gl = mujoco.GLContext(64, 64)  # we draw into the context's offscreen buffer
         Views._gl.make_current()
         self.scene = mujoco.MjvScene(model, maxgeom=10000)
         self.option = mujoco.MjvOption()
         self.context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
 
     def render(self, model, data, camera: str, height: int, width: int) -> np.ndarray:
+        if width > self.context.offWidth or height > self.context.offHeight:
+            raise ValueError(f"a {height}x{width} view exceeds the offscreen buffer "
+                             f"({self.context.offHeight}x{self.context.offWidth}); raise "
+                             f"<visual><global offwidth offheight> in the scene XML")
         cam = mujoco.MjvCamera()
         cam.type, cam.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, model.camera(camera).id
         mujoco.mjv_updateScene(model, data, self.option, None, cam, mujoco.mjtCatBit.mjCAT_ALL,
@@ -562,7 +568,7 @@ class TactileEnv(gymnasium.Env):
 
     def render_rgb(self, noise=True):
         h, w = self.rgb_size
-        views = Views.of(self._xml, self.model, h, w // 2)
+        views = Views.of(self._xml, self.model)
         rgb = np.concatenate([views.render(self.model, self.data, cam, h, w // 2)
                               for cam in ("front", "wrist")], axis=1)
         if self.dim and noise:  # sensor noise of a dark exposure

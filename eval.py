@@ -8,7 +8,7 @@ The model policy predicts a block (video, touch, action chunk), executes the chu
 --execute actions) and replans, with the clean past of its window as context (paper Sec. 5).
 Writes a JSON of per-trial outcomes and an MP4 of the first rollout next to the checkpoint.
 The trials run in one worker process per core, their envs in lockstep with one batched model
-call per replanning step; every trial ends as it would alone (about 7 s for 50 on 2 cores).
+call per replanning step; every trial ends as it would alone.
 """
 
 import argparse
@@ -263,12 +263,11 @@ def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execu
     """
     args = (task, policy, dim, model, execute, steps, video_path, size, seed_base, noise_scale)
     workers = max(1, min(workers, trials))
-    bar = tqdm(total=trials, desc=f"eval {task} {policy}", leave=False)
-    if workers == 1:
-        results, records = lockstep(list(range(trials)), parallel, *args, done=bar.update)
-    else:
-        results, records = in_processes(workers, trials, parallel, args, bar)
-    bar.close()
+    with tqdm(total=trials, desc=f"eval {task} {policy}", leave=False) as bar:
+        if workers == 1:
+            results, records = lockstep(list(range(trials)), parallel, *args, done=bar.update)
+        else:
+            results, records = in_processes(workers, trials, parallel, args, bar)
     if records:
         import plots
 
@@ -277,58 +276,73 @@ def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execu
     return [results[i] for i in range(trials)]
 
 
-def in_processes(workers: int, trials: int, parallel: int, args: tuple, bar) -> tuple:
-    """`lockstep` over shards of the trials in `workers` processes: forked, unless this process
-    already renders (a GL context's threads do not survive a fork), then spawned."""
+def in_processes(workers: int, trials: int, parallel: int, args: tuple, bar,
+                 stall_s: float = 600) -> tuple:
+    """`lockstep` over shards of the trials in `workers` processes (each keeps at least one
+    env). They are forked, unless this process already holds GL (a context's threads do not
+    survive a fork; `envs.Views` is checked, a `mujoco.Renderer` of the caller's is not) or
+    CUDA, then spawned. A worker that fails, dies or reports nothing for `stall_s` raises."""
     import multiprocessing
+    import time
     from queue import Empty
 
     import envs
 
-    ctx = multiprocessing.get_context("fork" if envs.Views._gl is None else "spawn")
+    held = envs.Views._gl is not None or torch.cuda.is_initialized()
+    ctx = multiprocessing.get_context("spawn" if held else "fork")
     messages = ctx.Queue()
     share = -(-parallel // workers)
     procs = [ctx.Process(target=shard, daemon=True,
-                         args=(messages, list(range(w, trials, workers)), share, args))
+                         args=(messages, w, list(range(w, trials, workers)), share, args))
              for w in range(workers)]
-    results, records, finished = {}, [], 0
+    results, records, reported, heard = {}, [], set(), time.monotonic()
     try:
         for proc in procs:
             proc.start()
-        while finished < workers:
+        while len(reported) < workers:
             try:
-                kind, payload = messages.get(timeout=5)
-            except Empty:  # make sure no worker died without a word
-                if any(p.exitcode not in (None, 0) for p in procs):
-                    raise RuntimeError("an evaluation worker died; see its output above")
+                kind, w, payload = messages.get(timeout=5)
+            except Empty:
+                gone = [w for w, p in enumerate(procs) if p.exitcode is not None]
+                if set(gone) - reported:
+                    raise RuntimeError(f"evaluation worker {min(set(gone) - reported)} exited "
+                                       f"without its results; see its output above")
+                if time.monotonic() - heard > stall_s:
+                    raise RuntimeError(f"no evaluation worker reported for {stall_s:.0f} s")
                 continue
+            heard = time.monotonic()
             if kind == "error":
-                raise RuntimeError(f"an evaluation worker failed:\n{payload}")
+                raise RuntimeError(f"evaluation worker {w} failed:\n{payload}")
             if kind == "done":
                 bar.update()
             else:
                 results.update(payload[0])
                 records += payload[1]
-                finished += 1
+                reported.add(w)
     finally:
         for proc in procs:
-            if proc.is_alive() and finished < workers:
+            if proc.pid is None:
+                continue  # never started
+            if proc.is_alive() and len(reported) < workers:
                 proc.terminate()
             proc.join()
     return results, records
 
 
-def shard(queue, indices: list, parallel: int, args: tuple):
-    """A worker process: its trials in lockstep on one thread, reported through `queue`."""
+def shard(messages, w: int, indices: list, parallel: int, args: tuple):
+    """Worker `w`: its trials in lockstep on one thread, reported through `messages`."""
+    import cv2
+
     torch.set_num_threads(1)
+    cv2.setNumThreads(1)
     try:
-        out = lockstep(indices, parallel, *args, done=lambda: queue.put(("done", None)))
+        out = lockstep(indices, parallel, *args, done=lambda: messages.put(("done", w, None)))
     except BaseException:
         import traceback
 
-        queue.put(("error", traceback.format_exc()))
+        messages.put(("error", w, traceback.format_exc()))
         raise
-    queue.put(("result", out))
+    messages.put(("result", w, out))
 
 
 def lockstep(indices: list, parallel: int, task, policy, dim, model, execute, steps, video_path,
@@ -418,7 +432,8 @@ def main(argv=None):
     p.add_argument("--no-video", action="store_true")
     p.add_argument("--parallel", type=int, default=50,
                    help="environments run in lockstep, one batched model call per step, "
-                        "shared by the workers; every trial's outcome is the same at any value")
+                        "shared by the workers (at least one each); every trial's outcome is "
+                        "the same at any value")
     p.add_argument("--workers", type=int, default=len(os.sched_getaffinity(0)),
                    help="processes of one thread each, the trials dealt out between them "
                         "(default: one per core); outcomes are the same at any value")

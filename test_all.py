@@ -1204,13 +1204,19 @@ def test_evaluation_workers_get_what_one_process_gets(tmp_path):
     model = _perturb(TactileWAM(Config.preset("tiny")), scale=0.05).eval()
     kwargs = {"execute": 2, "steps": 2, "parallel": 3}
     one = run_trials("peg", "model", 5, False, model, **kwargs)
+    assert len({r["peak_force_n"] for r in one}) > 1 and any(abs(r["last_grip"]) < 1 for r in one)
     assert envs.Views._gl is not None
-    assert run_trials("peg", "model", 5, False, model, workers=2, **kwargs) == one
+    video = str(tmp_path / "first.mp4")
+    assert run_trials("peg", "model", 5, False, model, workers=2, video_path=video,
+                      **kwargs) == one
+    assert os.path.getsize(video) > 0 and os.path.getsize(video[:-4] + "-contact.png") > 0
+    with pytest.raises(RuntimeError, match=r"worker \d failed"):
+        run_trials("peg", "model", 2, False, None, workers=2)  # no model to plan with
     torch.save(model, tmp_path / "model.pt")
     script = ("import json, sys, torch, envs, eval\n"
               f"model = torch.load({str(tmp_path / 'model.pt')!r}, weights_only=False)\n"
               f"out = eval.run_trials('peg', 'model', 5, False, model, workers=2, **{kwargs!r})\n"
-              "assert envs.Views._gl is None  # the workers rendered, forked\n"
+              "assert envs.Views._gl is None  # this process never rendered: forked workers\n"
               "print(json.dumps(out))")
     root = os.path.dirname(os.path.abspath(__file__))
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
@@ -1320,20 +1326,25 @@ def test_gymnasium_make_replays_a_seed_bit_for_bit():
 def test_shared_gl_context_renders_what_mujocos_renderer_renders():
     import mujoco
 
-    envs_ = [envs.make(name) for name in ("peg", "sort", "peg")]  # three envs share the context
+    # Two peg envs interleaved share a scene and context; search changes its lights per
+    # episode; one env renders at another size.
+    made = [envs.make("peg"), envs.make("sort"), envs.make("peg", rgb_size=(48, 96)),
+            envs.make("search")]
+    for i, env in enumerate(made):
+        env.reset(seed=i)
+    references = [mujoco.Renderer(env.model, env.rgb_size[0], env.rgb_size[1] // 2)
+                  for env in made]  # each its own context, made current
     rng = np.random.default_rng(0)
-    for env in envs_:
-        h, w = env.rgb_size
-        reference = mujoco.Renderer(env.model, h, w // 2)  # its own context, made current
-        for _ in range(5):
+    for _ in range(4):
+        for env, reference in zip(made, references):
             env.step(rng.uniform(-1, 1, 7))
             views = []
             for cam in ("front", "wrist"):
                 reference.update_scene(env.data, camera=cam)
                 views.append(reference.render())
             np.testing.assert_array_equal(env.render_rgb(noise=False), np.concatenate(views, 1))
+    for reference in references:
         reference.close()
-        env.close()
 
 
 def test_search_expert_reads_no_edge_when_its_grasp_touched_nothing():
