@@ -660,15 +660,18 @@ def collect(task, episodes, seed, out_dir, noise_std=NOISE_STD, workers=1, **opt
     shear (T+1, 2, 2) m, depth (T+1, 2, TAXELS, TAXELS) m, success bool, seed int,
     control_hz int. Episode i uses reset seed and noise drawn from (seed, i): reproducible.
     Each file is written to a temporary name and renamed, so a killed collection leaves only
-    whole episodes; run again, it skips them and gives the files of an uninterrupted run.
+    whole episodes; run again, it skips them and gives the files of an uninterrupted run. Two
+    runs collecting the same set side by side (a sweep's variants of one seed) leave each
+    other's temporary files alone and write the same files.
     `workers` > 1 records episodes in that many processes; as each episode depends on (seed,
     i) alone, the files hold the same arrays as a serial collection's (tested).
     """
     from tqdm import tqdm
 
     os.makedirs(out_dir, exist_ok=True)
-    for stale in glob.glob(os.path.join(out_dir, f"{task}_*.npz.tmp*")):  # a killed write
-        os.remove(stale)
+    for stale in glob.glob(os.path.join(out_dir, f"{task}_*.npz.tmp*")):
+        if not _alive(int(stale.rsplit(".tmp", 1)[1])):  # a killed write, not another run's
+            os.remove(stale)
     paths = [os.path.join(out_dir, f"{task}_{i:05d}.npz") for i in range(episodes)]
     todo = [i for i, p in enumerate(paths) if not os.path.exists(p)]
     job = functools.partial(_collect_episodes, task, seed, out_dir, noise_std, options)
@@ -685,6 +688,16 @@ def collect(task, episodes, seed, out_dir, noise_std=NOISE_STD, workers=1, **opt
             bar.update(len(job(chunk)))
     bar.close()
     return paths
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # another user's process
+    return True
 
 
 def _collect_episodes(task, seed, out_dir, noise_std, options, indices):

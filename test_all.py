@@ -984,6 +984,20 @@ def test_parallel_collection_writes_the_serial_files(tmp_path):
             assert np.array_equal(za[key], zb[key]), key
 
 
+def test_collection_removes_a_killed_writes_temporary_file_but_not_a_running_ones(tmp_path):
+    import subprocess
+    import sys
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    running = tmp_path / f"sort_00007.npz.tmp{os.getpid()}"  # another run's write in progress
+    killed = tmp_path / f"sort_00008.npz.tmp{dead}"
+    running.write_bytes(b"half")
+    killed.write_bytes(b"half")
+    envs.collect("sort", 1, 5, str(tmp_path))
+    assert running.exists() and not killed.exists()
+
+
 def test_collect_writes_documented_keys(tmp_path):
     paths = envs.collect("peg", 2, 0, str(tmp_path))
     again = envs.collect("peg", 1, 0, str(tmp_path / "again"))
