@@ -4,7 +4,8 @@
     python bench.py model --rounds 5           #   against d0995ee (and d08e8ba) side by side
     python bench.py table  [--seeds 50]        # expert / tactile-blind success per task
     python bench.py env-speed [--steps 300]    # control steps/s, tiny and 320x160
-    python bench.py eval-speed [--ckpt C] [--trials 50]   # closed-loop trials: lockstep or not
+    python bench.py eval-speed [--ckpt C] [--trials 50]   # closed-loop trials: workers against
+                                               #   87af785, then lockstep or not, compared
     python bench.py random [--episodes 1000]   # random actions: NaN, warnings, forces
     python bench.py collect --task peg [--episodes 100]   # demo collection time
     python bench.py video --task peg [--out media]        # MP4, PNG strip, contact PNG
@@ -35,6 +36,25 @@ RUNAWAY_N = 200.0  # a pad force above this at a control step counts as a runawa
 BASELINE = "d0995ee"  # the model code before issue 9's speed work (losses as now)
 REFERENCE = "d08e8ba"  # the commit issue 9 measured (older losses), for reference
 CODE_FILES = ("tactile_wam.py", "attention.py", "proxy.py", "train.py")
+EVAL_BASELINE = "87af785"  # evaluation before worker processes, shared renderers, llvmpipe's threads off
+EVAL_FILES = CODE_FILES + ("envs.py", "tasks.py", "eval.py", "plots.py")
+EVAL_ARM = """
+import json, sys, time
+sys.path.insert(0, sys.argv[1])
+import torch
+import eval as evaluation
+from tactile_wam import load_checkpoint, model_from_checkpoint
+
+ckpt_path, trials, workers, threads = sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
+torch.set_num_threads(threads)
+ckpt = load_checkpoint(ckpt_path)
+model = model_from_checkpoint(ckpt, "raw")
+extra = {"workers": workers} if workers > 1 else {}
+t = time.perf_counter()
+out = evaluation.run_trials(ckpt["tasks"][0], "model", trials, False, model,
+                            size=model.cfg.image_size, parallel=trials, **extra)
+print(json.dumps({"s": time.perf_counter() - t, "wins": sum(r["success"] for r in out)}))
+"""
 
 
 def median_ms(fn, repeats: int, warmup: int = 3) -> float:
@@ -48,11 +68,11 @@ def median_ms(fn, repeats: int, warmup: int = 3) -> float:
     return 1000 * statistics.median(times)
 
 
-def checkout(commit: str, root: str) -> str:
+def checkout(commit: str, root: str, files=CODE_FILES) -> str:
     """The model files of `commit` in a folder of their own (`git show`, no work tree touched)."""
     out = os.path.join(root, commit)
     os.makedirs(out, exist_ok=True)
-    for name in CODE_FILES:
+    for name in files:
         text = subprocess.run(["git", "show", f"{commit}:{name}"], capture_output=True, text=True,
                               check=True, cwd=os.path.dirname(os.path.abspath(__file__))).stdout
         with open(os.path.join(out, name), "w") as f:
@@ -260,21 +280,54 @@ def speed(steps):
             print(f"{name:8s} rgb+tactile {size[0]}x{size[1]}: {rate:6.0f} steps/s")
 
 
-def eval_speed(ckpt_path, trials, threads):
-    """Seconds for `trials` closed-loop trials: in worker processes (one per core, lockstep),
-    then in this process one at a time and in lockstep (10, then all at once) on `threads`
-    threads, with the outcomes compared: every arrangement must give each trial what it gets
-    alone."""
+def eval_arm(code: str, ckpt_path: str, trials: int, workers: int, threads: int,
+             env=None) -> dict:
+    """One timed run_trials of the code in `code`, in a fresh process: {s, wins}."""
+    import json
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", EVAL_ARM, code, ckpt_path, str(trials),
+                           str(workers), str(threads)], capture_output=True, text=True,
+                          check=True, env=env)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def eval_speed(ckpt_path, trials, threads, rounds):
+    """Seconds for `trials` closed-loop trials: this code's default (worker processes, one per
+    core) against EVAL_BASELINE's best (one process of 2 threads, all trials in lockstep), in
+    fresh processes, alternated for `rounds`; then, in this process, one at a time and in
+    lockstep (10, then all) on `threads` threads, with the outcomes of every arrangement
+    compared: each trial must get what it gets alone."""
+    import tempfile
+
     import eval as evaluation
     from tactile_wam import load_checkpoint, model_from_checkpoint
 
     ckpt_path = ckpt_path or evaluation.newest_checkpoint("peg")
     if ckpt_path is None:
         raise SystemExit("eval-speed needs a checkpoint: pass --ckpt, or run train.py --tiny")
+    ckpt_path = os.path.abspath(ckpt_path)
+    cores = len(os.sched_getaffinity(0))
+    here = os.path.dirname(os.path.abspath(__file__))
+    # The baseline as it ran: Mesa's default threads (envs.py now sets LP_NUM_THREADS=0).
+    old_env = {k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"}
+    times = {"now": [], EVAL_BASELINE: []}
+    with tempfile.TemporaryDirectory() as root:
+        base = checkout(EVAL_BASELINE, root, EVAL_FILES)
+        for r in range(rounds):
+            now = eval_arm(here, ckpt_path, trials, cores, 1)
+            old = eval_arm(base, ckpt_path, trials, 1, 2, env=old_env)
+            times["now"].append(now["s"])
+            times[EVAL_BASELINE].append(old["s"])
+            print(f"round {r + 1}: now {now['s']:.1f} s ({now['wins']}/{trials}), "
+                  f"{EVAL_BASELINE} {old['s']:.1f} s ({old['wins']}/{trials})", flush=True)
+    now, old = (statistics.median(times[k]) for k in ("now", EVAL_BASELINE))
+    print(f"{trials} trials, median of {rounds}: now {now:.1f} s ({cores} workers of 1 thread, "
+          f"lockstep {trials}), {EVAL_BASELINE} {old:.1f} s (1 process of 2 threads, lockstep "
+          f"{trials}): x{old / now:.2f}")
     ckpt = load_checkpoint(ckpt_path)
     model, task = model_from_checkpoint(ckpt, "raw"), ckpt["tasks"][0]
-    cores = len(os.sched_getaffinity(0))
-    print(f"{ckpt_path} ({task}), load average {os.getloadavg()[0]:.1f}")
+    print(f"in this process: {ckpt_path} ({task}), load average {os.getloadavg()[0]:.1f}")
     runs = {}
     # Workers first: they fork from a process that has not rendered yet (see eval.in_processes).
     arms = [(cores, trials)] * (cores > 1) + [(1, 1), (1, 10), (1, trials)]
@@ -609,7 +662,7 @@ def main(argv=None):
     elif a.command == "env-speed":
         speed(a.steps)
     elif a.command == "eval-speed":
-        eval_speed(a.ckpt, a.trials, a.threads)
+        eval_speed(a.ckpt, a.trials, a.threads, a.rounds)
     elif a.command == "random":
         random_episodes(a.episodes or 1000, a.tasks.split(",") if a.tasks else None)
     elif a.command == "certificate":
