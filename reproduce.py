@@ -694,19 +694,28 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
               "| difference | task | diff | 95 % interval | seeds x trials |",
               "|---|---|---|---|---|"]
     for a, b in PAIRS:
-        for task in tasks + ["suite"]:
-            if task == "suite":
-                common = [t for t in tasks if set(by.get((t, a), {})) & set(by.get((t, b), {}))]
-                if len(common) < 2:
-                    continue
-                seeds = set.intersection(*(set(by[(t, a)]) & set(by[(t, b)]) for t in common))
-                xa = {s: np.concatenate([by[(t, a)][s] for t in common]) for s in seeds}
-                xb = {s: np.concatenate([by[(t, b)][s] for t in common]) for s in seeds}
-            else:
-                xa, xb = by.get((task, a), {}), by.get((task, b), {})
-            res = paired_bootstrap(xa, xb)
+        paired = {t: set(by.get((t, a), {})) & set(by.get((t, b), {})) for t in tasks}
+        for task in tasks:
+            res = paired_bootstrap(by.get((task, a), {}), by.get((task, b), {}))
             if res:
                 lines.append(f"| {a} - {b} | {task} | {100 * res['diff']:+.1f} pp | "
+                             f"{100 * res['lo']:+.1f} to {100 * res['hi']:+.1f} | "
+                             f"{res['seeds']} x {res['trials']} |")
+        # The suite pairs training seeds across tasks: every task at the seeds all share, and,
+        # where some task has fewer seeds, also the tasks that have all of them.
+        common = [t for t in tasks if paired[t]]
+        every = set().union(*paired.values())
+        for group in dict.fromkeys((tuple(common), tuple(t for t in common
+                                                         if paired[t] == every))):
+            if len(group) < 2:
+                continue
+            seeds = set.intersection(*(paired[t] for t in group))
+            res = paired_bootstrap(
+                {s: np.concatenate([by[(t, a)][s] for t in group]) for s in seeds},
+                {s: np.concatenate([by[(t, b)][s] for t in group]) for s in seeds})
+            if res:
+                label = "suite" if group == tuple(common) else f"suite: {', '.join(group)}"
+                lines.append(f"| {a} - {b} | {label} | {100 * res['diff']:+.1f} pp | "
                              f"{100 * res['lo']:+.1f} to {100 * res['hi']:+.1f} | "
                              f"{res['seeds']} x {res['trials']} |")
     lines += ["", "Touch reliance: mean L2 change of the action chunk when the tactile stream, "
