@@ -36,7 +36,8 @@ RUNAWAY_N = 200.0  # a pad force above this at a control step counts as a runawa
 BASELINE = "d0995ee"  # the model code before issue 9's speed work (losses as now)
 REFERENCE = "d08e8ba"  # the commit issue 9 measured (older losses), for reference
 CODE_FILES = ("tactile_wam.py", "attention.py", "proxy.py", "train.py")
-EVAL_BASELINE = "87af785"  # evaluation before worker processes, shared renderers, llvmpipe's threads off
+# Evaluation before the worker processes, the shared renderers and llvmpipe's threads off.
+EVAL_BASELINE = "87af785"
 EVAL_FILES = CODE_FILES + ("envs.py", "tasks.py", "eval.py", "plots.py")
 EVAL_ARM = """
 import json, sys, time
@@ -45,7 +46,7 @@ import torch
 import eval as evaluation
 from tactile_wam import load_checkpoint, model_from_checkpoint
 
-ckpt_path, trials, workers, threads = sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
+ckpt_path, (trials, workers, threads) = sys.argv[2], map(int, sys.argv[3:6])
 torch.set_num_threads(threads)
 ckpt = load_checkpoint(ckpt_path)
 model = model_from_checkpoint(ckpt, "raw")

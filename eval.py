@@ -303,10 +303,10 @@ def in_processes(workers: int, trials: int, parallel: int, args: tuple, bar,
             try:
                 kind, w, payload = messages.get(timeout=5)
             except Empty:
-                gone = [w for w, p in enumerate(procs) if p.exitcode is not None]
-                if set(gone) - reported:
-                    raise RuntimeError(f"evaluation worker {min(set(gone) - reported)} exited "
-                                       f"without its results; see its output above")
+                lost = {w for w, p in enumerate(procs) if p.exitcode is not None} - reported
+                if lost:
+                    raise RuntimeError(f"evaluation worker {min(lost)} exited without its "
+                                       f"results; see its output above")
                 if time.monotonic() - heard > stall_s:
                     raise RuntimeError(f"no evaluation worker reported for {stall_s:.0f} s")
                 continue

@@ -671,7 +671,7 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
     for task in tasks + ["suite"]:
         cells = []
         for v in variants:
-            if task == "suite":  # over the tasks where every variant has a finished run
+            if task == "suite":  # over the tasks with the whole ladder (`complete`)
                 if not complete or not all((t, v) in by for t in complete):
                     cells.append("-")
                     continue
@@ -693,14 +693,16 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
               "finished the same training seeds):", "",
               "| difference | task | diff | 95 % interval | seeds x trials |",
               "|---|---|---|---|---|"]
+    def difference(a, b, label, res):
+        if res:
+            lines.append(f"| {a} - {b} | {label} | {100 * res['diff']:+.1f} pp | "
+                         f"{100 * res['lo']:+.1f} to {100 * res['hi']:+.1f} | "
+                         f"{res['seeds']} x {res['trials']} |")
+
     for a, b in PAIRS:
         paired = {t: set(by.get((t, a), {})) & set(by.get((t, b), {})) for t in tasks}
         for task in tasks:
-            res = paired_bootstrap(by.get((task, a), {}), by.get((task, b), {}))
-            if res:
-                lines.append(f"| {a} - {b} | {task} | {100 * res['diff']:+.1f} pp | "
-                             f"{100 * res['lo']:+.1f} to {100 * res['hi']:+.1f} | "
-                             f"{res['seeds']} x {res['trials']} |")
+            difference(a, b, task, paired_bootstrap(by.get((task, a), {}), by.get((task, b), {})))
         # The suite pairs training seeds across tasks: every task at the seeds all share, and,
         # where some task has fewer seeds, also the tasks that have all of them.
         common = [t for t in tasks if paired[t]]
@@ -713,11 +715,8 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
             res = paired_bootstrap(
                 {s: np.concatenate([by[(t, a)][s] for t in group]) for s in seeds},
                 {s: np.concatenate([by[(t, b)][s] for t in group]) for s in seeds})
-            if res:
-                label = "suite" if group == tuple(common) else f"suite: {', '.join(group)}"
-                lines.append(f"| {a} - {b} | {label} | {100 * res['diff']:+.1f} pp | "
-                             f"{100 * res['lo']:+.1f} to {100 * res['hi']:+.1f} | "
-                             f"{res['seeds']} x {res['trials']} |")
+            label = "suite" if group == tuple(common) else f"suite: {', '.join(group)}"
+            difference(a, b, label, res)
     lines += ["", "Touch reliance: mean L2 change of the action chunk when the tactile stream, "
               "the camera stream or the sampling noise is swapped (same step, two held-out "
               "episodes); averaged over training seeds.", "",
