@@ -642,6 +642,7 @@ def load_records(root=RESULTS_DIR):
 
 def report(root=RESULTS_DIR, out="RESULTS.md"):
     """RESULTS.md and PNG figures from the finished records; returns the markdown."""
+    import envs
     import plots
     from eval import wilson
 
@@ -654,17 +655,22 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
         by.setdefault((r["task"], r["variant"]), {})[r["seed"]] = np.array(r["eval"], bool)
     tasks = list(dict.fromkeys(r["task"] for r in records))
     variants = [v for v in VARIANT_ORDER if any(v == r["variant"] for r in records)]
-    # The suite sums the tasks with the whole ladder (the first tier's variants that ran); a
-    # variant outside it (force_only, bias_only) gets a suite cell only where it ran on all.
+    # The suite sums the needs_touch tasks with the whole ladder (the first tier's variants
+    # that ran); the control task answers another question (does touch cost where the camera
+    # suffices), so it keeps its own rows. A variant outside the ladder (force_only,
+    # bias_only) gets a suite cell only where it ran on all.
+    touch_tasks = [t for t in tasks if envs.TASKS[t].needs_touch]
+    shown = {t: t if t in touch_tasks else f"{t} (control)" for t in tasks}
     ladder = [v for v in TIERS[0] if v in variants]
-    complete = [t for t in tasks if all((t, v) in by for v in ladder)]
+    complete = [t for t in touch_tasks if all((t, v) in by for v in ladder)]
     lines = ["# Results: the paper's ablations at tiny scale",
              "",
              f"Written by `python reproduce.py report` from {len(records)} finished runs under "
              f"`{root}/`. Success on {len(records[0]['eval'])} evaluation seeds per run (95 % "
              f"Wilson interval over all trials of a cell); `n` counts training seeds. The suite "
-             f"row sums the tasks where {', '.join(ladder)} have each finished a run: "
-             f"{', '.join(complete) or 'none yet'}.",
+             f"row sums the tasks that need touch where {', '.join(ladder)} have each "
+             f"finished a run: {', '.join(complete) or 'none yet'}; a control task is left "
+             f"out of it.",
              "", "| task | " + " | ".join(variants) + " |",
              "|---|" + "---|" * len(variants)]
     rows = []
@@ -686,7 +692,7 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
             cells.append(f"{k}/{n} ({100 * k / n:.0f} %, {100 * lo:.0f}-{100 * hi:.0f}; "
                          f"n={len(runs)})")
             rows.append({"label": f"{task} {v}", "successes": k, "trials": n, "group": v})
-        lines.append(f"| {'**suite**' if task == 'suite' else task} | " + " | ".join(cells)
+        lines.append(f"| {'**suite**' if task == 'suite' else shown[task]} | " + " | ".join(cells)
                      + " |")
     lines += ["", "Paired differences of success rate (bootstrap over training seeds and "
               "evaluation seeds, 10,000 resamples; a task enters only where both variants "
@@ -702,11 +708,12 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
     for a, b in PAIRS:
         paired = {t: set(by.get((t, a), {})) & set(by.get((t, b), {})) for t in tasks}
         for task in tasks:
-            difference(a, b, task, paired_bootstrap(by.get((task, a), {}), by.get((task, b), {})))
-        # The suite pairs training seeds across tasks: every task at the seeds all share, and,
-        # where some task has fewer seeds, also the tasks that have all of them.
-        common = [t for t in tasks if paired[t]]
-        every = set().union(*paired.values())
+            difference(a, b, shown[task],
+                       paired_bootstrap(by.get((task, a), {}), by.get((task, b), {})))
+        # The suite pairs training seeds across the tasks that need touch: every task at the
+        # seeds all share, and, where some task has fewer seeds, also those that have all.
+        common = [t for t in touch_tasks if paired[t]]
+        every = set().union(*(paired[t] for t in touch_tasks))
         for group in dict.fromkeys((tuple(common), tuple(t for t in common
                                                          if paired[t] == every))):
             if len(group) < 2:
@@ -727,7 +734,7 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
             rel = [r["reliance"] for r in records if (r["task"], r["variant"]) == (task, v)]
             if rel:
                 m = {k: np.mean([x[k] for x in rel]) for k in ("touch", "camera", "noise")}
-                lines.append(f"| {task} | {v} | {m['touch']:.3f} | {m['camera']:.3f} | "
+                lines.append(f"| {shown[task]} | {v} | {m['touch']:.3f} | {m['camera']:.3f} | "
                              f"{m['noise']:.3f} | {m['touch'] / max(m['camera'], 1e-9):.2f} | "
                              f"{m['touch'] / max(m['noise'], 1e-9):.2f} |")
     for name in sorted(os.listdir(root)):

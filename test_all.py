@@ -1627,6 +1627,30 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
     assert all(abs(sum(row.values()) - 1) < 1e-4 and row["state"] > 0 for row in looks)
 
 
+def test_report_keeps_the_control_task_out_of_the_suite(workdir):
+    """The suite total answers 'does touch help where it is needed'; the control task (pick)
+    gets its own rows, marked, and changes none of the suite's figures."""
+    import reproduce
+
+    os.makedirs("res/runs")
+    rng = np.random.default_rng(0)
+    for task in ("peg", "sort", "pick"):
+        for variant in ("rgb", "full"):
+            for seed in (42, 43):
+                record = {"task": task, "variant": variant, "seed": seed,
+                          "eval": (rng.random(20) < 0.5).tolist(), "validation": [True],
+                          "reliance": {"touch": 0.0, "camera": 1.0, "noise": 1.0}}
+                with open(reproduce.record_path(task, variant, seed, root="res"), "w") as f:
+                    json.dump(record, f)
+    text = reproduce.report("res", "RESULTS.md")
+    touch = [r for r in reproduce.load_records("res") if r["task"] != "pick"]
+    k = {v: sum(sum(r["eval"]) for r in touch if r["variant"] == v) for v in ("rgb", "full")}
+    assert f"| **suite** | {k['rgb']}/80 " in text and f"| {k['full']}/80 " in text
+    assert "| pick (control) | " in text and "| full - rgb | pick (control) |" in text
+    (suite,) = [line for line in text.splitlines() if line.startswith("| full - rgb | suite")]
+    assert suite.endswith("| 2 x 40 |")  # peg's and sort's 20 trials a seed, not pick's too
+
+
 def test_reproduce_plan_puts_whole_ladders_first():
     import reproduce
 
