@@ -146,17 +146,31 @@ def sweep(opts):
     report(opts.results, opts.report_to)
 
 
+def agreement_models(res) -> set:
+    """The variants an agreement result scores ('full vs rgb' -> full; rgb is the reference)."""
+    return {"rgb"} | {k.split(" vs ")[0] for k in res["scores"]}
+
+
 def diagnostics(tasks, opts):
-    """Table 3's agreement for every (task, seed) whose ladder runs (rgb, naive, videoclean and
-    full, of those swept) have finished, and the misalignment once; each is skipped when its
-    JSON exists."""
+    """Table 3's agreement for every (task, seed) with rgb and at least one more ladder run
+    (rgb, naive, videoclean, full) finished, over all of them; rewritten when a later call has
+    finished more of the ladder. Then the misalignment once (skipped when its JSON exists)."""
     suffix = "-small" if opts.small else ""
     for task in tasks:
         for seed in opts.seeds:
             out = os.path.join(opts.results, f"agreement-{task}-s{seed}.json")
-            ladder = [v for v in TIERS[0] if v in opts.variants.split(",")]
-            done = [os.path.exists(record_path(task, v, seed, opts.results)) for v in ladder]
-            if os.path.exists(out) or "rgb" not in ladder or len(ladder) < 2 or not all(done):
+            ladder = [v for v in TIERS[0]
+                      if os.path.exists(record_path(task, v, seed, opts.results))]
+            if "rgb" not in ladder or len(ladder) < 2:
+                continue
+            if os.path.exists(out):
+                with open(out) as f:
+                    if agreement_models(json.load(f)) >= set(ladder):
+                        continue
+            ckpts = [os.path.join("runs", f"rep-{task}-{v}-s{seed}{suffix}", "ckpt.pt")
+                     for v in ladder]
+            if not all(map(os.path.exists, ckpts)):  # records committed, checkpoints elsewhere
+                print(f"skipped {out}: needs {', '.join(ckpts)}", flush=True)
                 continue
             res = agreement(task, seed, opts.windows, suffix=suffix, variants=ladder)
             with open(out, "w") as f:

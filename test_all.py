@@ -1651,6 +1651,37 @@ def test_report_keeps_the_control_task_out_of_the_suite(workdir):
     assert suite.endswith("| 2 x 40 |")  # peg's and sort's 20 trials a seed, not pick's too
 
 
+def test_agreement_is_rewritten_when_the_ladder_grows(workdir, monkeypatch):
+    """A later call that finishes naive and videoclean (say `--variants naive,videoclean`)
+    rewrites an agreement that scored rgb and full only; a complete one is left alone."""
+    import argparse
+
+    import reproduce
+
+    calls = []
+    def fake_agreement(task, seed, windows, suffix="", variants=()):
+        calls.append(tuple(variants))
+        return {"task": task, "seed": seed, "scores": {f"{v} vs rgb": {} for v in variants
+                                                       if v != "rgb"}}
+    monkeypatch.setattr(reproduce, "agreement", fake_agreement)
+    os.makedirs("res/runs")
+    open("res/misalignment.json", "w").close()  # measured once already
+    with open("res/agreement-peg-s42.json", "w") as f:
+        json.dump({"scores": {"full vs rgb": {}, "full vs truth": {}}}, f)
+    for v in ("rgb", "full", "naive", "videoclean"):
+        open(reproduce.record_path("peg", v, 42, root="res"), "w").close()
+        os.makedirs(f"runs/rep-peg-{v}-s42")
+        open(f"runs/rep-peg-{v}-s42/ckpt.pt", "w").close()
+    opts = argparse.Namespace(small=False, seeds=[42], variants="naive,videoclean",
+                              results="res", windows=3)
+    reproduce.diagnostics(["peg"], opts)
+    assert calls == [("rgb", "full", "naive", "videoclean")]
+    with open("res/agreement-peg-s42.json") as f:
+        assert reproduce.agreement_models(json.load(f)) == {"rgb", "full", "naive", "videoclean"}
+    reproduce.diagnostics(["peg"], opts)
+    assert len(calls) == 1  # complete now: not recomputed
+
+
 def test_reproduce_plan_puts_whole_ladders_first():
     import reproduce
 
