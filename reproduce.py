@@ -63,6 +63,11 @@ def record_path(task, variant, seed, root=RESULTS_DIR):
     return os.path.join(root, "runs", f"{task}-{variant}-s{seed}.json")
 
 
+def run_name(task, variant, seed, suffix=""):
+    """The run's folder under runs/ (suffix '-small' for the CI mode)."""
+    return f"rep-{task}-{variant}-s{seed}{suffix}"
+
+
 def run(cmd, log):
     with open(log, "a") as f:
         f.write(f"$ {' '.join(cmd)}\n")
@@ -76,7 +81,7 @@ def one_run(task, variant, seed, opts):
     out = record_path(task, variant, seed, opts.results)
     if os.path.exists(out):
         return out
-    name = f"rep-{task}-{variant}-s{seed}{'-small' if opts.small else ''}"
+    name = run_name(task, variant, seed, "-small" if opts.small else "")
     run_dir = os.path.join("runs", name)
     os.makedirs(run_dir, exist_ok=True)
     log = os.path.join(run_dir, "reproduce.log")
@@ -167,7 +172,7 @@ def diagnostics(tasks, opts):
                 with open(out) as f:
                     if agreement_models(json.load(f)) >= set(ladder):
                         continue
-            ckpts = [os.path.join("runs", f"rep-{task}-{v}-s{seed}{suffix}", "ckpt.pt")
+            ckpts = [os.path.join("runs", run_name(task, v, seed, suffix), "ckpt.pt")
                      for v in ladder]
             if not all(map(os.path.exists, ckpts)):  # records committed, checkpoints elsewhere
                 print(f"skipped {out}: needs {', '.join(ckpts)}", flush=True)
@@ -507,7 +512,7 @@ def agreement(task, seed, windows=60, runs_dir="runs", suffix="",
     torch.set_num_threads(1)
     instruction = envs.TASKS[task].instruction
     models = {v: model_from_checkpoint(load_checkpoint(
-        os.path.join(runs_dir, f"rep-{task}-{v}-s{seed}{suffix}", "ckpt.pt")), "raw")
+        os.path.join(runs_dir, run_name(task, v, seed, suffix), "ckpt.pt")), "raw")
         for v in variants}
     cfg = models["rgb"].cfg
     f = cfg.frames_per_block
