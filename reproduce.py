@@ -4,6 +4,7 @@
     python reproduce.py --budget-min 0      # the whole plan (about 20 hours here)
     python reproduce.py report              # RESULTS.md and figures from what has finished
     python reproduce.py --small             # a task, two variants, a few steps (the test)
+    python reproduce.py --steps 12000       # the same plan at another schedule, kept apart
 
 Each run trains one (task, variant, training seed) with the default tiny recipe, then
 evaluates it on 100 evaluation seeds and 50 validation seeds and measures its touch reliance.
@@ -64,7 +65,8 @@ def record_path(task, variant, seed, root=RESULTS_DIR):
 
 
 def run_name(task, variant, seed, suffix=""):
-    """The run's folder under runs/ (suffix '-small' for the CI mode)."""
+    """The run's folder under runs/ (suffix '-small' for the CI mode, '-steps<n>' for a
+    schedule under test)."""
     return f"rep-{task}-{variant}-s{seed}{suffix}"
 
 
@@ -81,7 +83,7 @@ def one_run(task, variant, seed, opts):
     out = record_path(task, variant, seed, opts.results)
     if os.path.exists(out):
         return out
-    name = run_name(task, variant, seed, "-small" if opts.small else "")
+    name = run_name(task, variant, seed, opts.suffix)
     run_dir = os.path.join("runs", name)
     os.makedirs(run_dir, exist_ok=True)
     log = os.path.join(run_dir, "reproduce.log")
@@ -160,7 +162,7 @@ def diagnostics(tasks, opts):
     """Table 3's agreement for every (task, seed) with rgb and at least one more ladder run
     (rgb, naive, videoclean, full) finished, over all of them; rewritten when a later call has
     finished more of the ladder. Then the misalignment once (skipped when its JSON exists)."""
-    suffix = "-small" if opts.small else ""
+    suffix = opts.suffix
     for task in tasks:
         for seed in opts.seeds:
             out = os.path.join(opts.results, f"agreement-{task}-s{seed}.json")
@@ -182,7 +184,7 @@ def diagnostics(tasks, opts):
                 json.dump(res, f, indent=1)
             print(f"wrote {out}", flush=True)
     out = os.path.join(opts.results, "misalignment.json")
-    if not os.path.exists(out):
+    if not os.path.exists(out) and not opts.steps:  # model-free: the preset's sweep has it
         res = misalignment(tasks, opts.frame_pairs, episodes=opts.demo_episodes,
                            out_dir=opts.results)
         with open(out, "w") as f:
@@ -778,7 +780,8 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
     return text
 
 
-def main(argv=None):
+def options(argv=None):
+    """The parsed command line, with the CI mode's and a schedule under test's settings."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("command", nargs="?", default="sweep",
                    choices=("sweep", "report", "reliance", "misalignment", "agreement",
@@ -805,8 +808,16 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=30, help="offline, attention: held-out demos")
     p.add_argument("--touch", choices=("observed", "rest", "future-truth", "future-held"),
                    default="observed", help="offline: the observed touch, or an intervention")
+    p.add_argument("--steps", type=int, help="train this many steps, not the preset's 6000: a "
+                   "recipe under test, with its own runs/rep-*-steps<n> and results/steps-<n>/")
     opts = p.parse_args(argv)
-    opts.train_args, opts.demo_episodes = [], 200
+    opts.train_args, opts.demo_episodes, opts.suffix = [], 200, ""
+    if opts.steps:  # kept apart, so the preset's records never mix with another schedule's
+        opts.train_args, opts.suffix = ["--steps", str(opts.steps)], f"-steps{opts.steps}"
+        if opts.results == RESULTS_DIR:
+            opts.results = os.path.join(RESULTS_DIR, f"steps-{opts.steps}")
+        if opts.report_to == "RESULTS.md":
+            opts.report_to = os.path.join(opts.results, "RESULTS.md")
     if opts.small:
         opts.tasks = opts.tasks or "peg"
         opts.variants, opts.seeds, opts.workers = "rgb,full", [42], 1
@@ -814,6 +825,12 @@ def main(argv=None):
         opts.windows, opts.frame_pairs, opts.demo_episodes = 3, 40, 4
         opts.train_args = ["--steps", "3", "--episodes", "4", "--vae-steps", "2",
                            "--ckpt-every", "3", "--log-every", "1"]
+        opts.suffix = "-small"
+    return opts
+
+
+def main(argv=None):
+    opts = options(argv)
     if opts.command == "reliance":
         res = reliance(opts.ckpt, opts.pairs)
         with open(opts.out, "w") as f:
@@ -848,7 +865,7 @@ def main(argv=None):
         os.makedirs(opts.results, exist_ok=True)
         for task in (opts.tasks or "peg").split(","):
             for seed in opts.seeds:
-                res = agreement(task, seed, opts.windows)
+                res = agreement(task, seed, opts.windows, suffix=opts.suffix)
                 with open(os.path.join(opts.results, f"agreement-{task}-s{seed}.json"), "w") as f:
                     json.dump(res, f, indent=1)
                 print(json.dumps({k: v for k, v in res.items() if k != "scores"}, indent=1))

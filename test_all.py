@@ -1682,6 +1682,21 @@ def test_agreement_is_rewritten_when_the_ladder_grows(workdir, monkeypatch):
     assert len(calls) == 1  # complete now: not recomputed
 
 
+def test_reproduce_keeps_another_schedule_apart():
+    """--steps trains the same plan longer into its own runs and records, never the preset's."""
+    import reproduce
+
+    preset = reproduce.options([])
+    assert (preset.results, preset.report_to, preset.suffix) == ("results", "RESULTS.md", "")
+    assert preset.train_args == []
+    longer = reproduce.options(["--steps", "12000"])
+    assert longer.train_args == ["--steps", "12000"] and longer.suffix == "-steps12000"
+    assert longer.results == os.path.join("results", "steps-12000")
+    assert longer.report_to == os.path.join("results", "steps-12000", "RESULTS.md")
+    assert reproduce.run_name("peg", "full", 42, longer.suffix) == "rep-peg-full-s42-steps12000"
+    assert reproduce.options(["--steps", "12000", "--results", "r"]).results == "r"
+
+
 def test_reproduce_plan_puts_whole_ladders_first():
     import reproduce
 
