@@ -1654,7 +1654,6 @@ def test_report_keeps_the_control_task_out_of_the_suite(workdir):
 def test_agreement_is_rewritten_when_the_ladder_grows(workdir, monkeypatch):
     """A later call that finishes naive and videoclean (say `--variants naive,videoclean`)
     rewrites an agreement that scored rgb and full only; a complete one is left alone."""
-    import argparse
 
     import reproduce
 
@@ -1672,8 +1671,8 @@ def test_agreement_is_rewritten_when_the_ladder_grows(workdir, monkeypatch):
         open(reproduce.record_path("peg", v, 42, root="res"), "w").close()
         os.makedirs(f"runs/rep-peg-{v}-s42")
         open(f"runs/rep-peg-{v}-s42/ckpt.pt", "w").close()
-    opts = argparse.Namespace(small=False, seeds=[42], variants="naive,videoclean",
-                              results="res", windows=3)
+    opts = reproduce.options(["--seeds", "42", "--variants", "naive,videoclean", "--results",
+                              "res", "--windows", "3"])
     reproduce.diagnostics(["peg"], opts)
     assert calls == [("rgb", "full", "naive", "videoclean")]
     with open("res/agreement-peg-s42.json") as f:
