@@ -162,7 +162,6 @@ def diagnostics(tasks, opts):
     """Table 3's agreement for every (task, seed) with rgb and at least one more ladder run
     (rgb, naive, videoclean, full) finished, over all of them; rewritten when a later call has
     finished more of the ladder. Then the misalignment once (skipped when its JSON exists)."""
-    suffix = opts.suffix
     for task in tasks:
         for seed in opts.seeds:
             out = os.path.join(opts.results, f"agreement-{task}-s{seed}.json")
@@ -174,12 +173,12 @@ def diagnostics(tasks, opts):
                 with open(out) as f:
                     if agreement_models(json.load(f)) >= set(ladder):
                         continue
-            ckpts = [os.path.join("runs", run_name(task, v, seed, suffix), "ckpt.pt")
+            ckpts = [os.path.join("runs", run_name(task, v, seed, opts.suffix), "ckpt.pt")
                      for v in ladder]
             if not all(map(os.path.exists, ckpts)):  # records committed, checkpoints elsewhere
                 print(f"skipped {out}: needs {', '.join(ckpts)}", flush=True)
                 continue
-            res = agreement(task, seed, opts.windows, suffix=suffix, variants=ladder)
+            res = agreement(task, seed, opts.windows, suffix=opts.suffix, variants=ladder)
             with open(out, "w") as f:
                 json.dump(res, f, indent=1)
             print(f"wrote {out}", flush=True)

@@ -1654,7 +1654,6 @@ def test_report_keeps_the_control_task_out_of_the_suite(workdir):
 def test_agreement_is_rewritten_when_the_ladder_grows(workdir, monkeypatch):
     """A later call that finishes naive and videoclean (say `--variants naive,videoclean`)
     rewrites an agreement that scored rgb and full only; a complete one is left alone."""
-
     import reproduce
 
     calls = []
