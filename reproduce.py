@@ -810,6 +810,9 @@ def options(argv=None):
     p.add_argument("--steps", type=int, help="train this many steps, not the preset's 6000: a "
                    "recipe under test, with its own runs/rep-*-steps<n> and results/steps-<n>/")
     opts = p.parse_args(argv)
+    if opts.small and opts.steps:  # --small brings its own 3 steps and folders
+        p.error("--small and --steps exclude each other: --small trains 3 steps into "
+                "runs/rep-*-small")
     opts.train_args, opts.demo_episodes, opts.suffix = [], 200, ""
     if opts.steps:  # kept apart, so the preset's records never mix with another schedule's
         opts.train_args, opts.suffix = ["--steps", str(opts.steps)], f"-steps{opts.steps}"

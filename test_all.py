@@ -1693,6 +1693,8 @@ def test_reproduce_keeps_another_schedule_apart():
     assert longer.report_to == os.path.join("results", "steps-12000", "RESULTS.md")
     assert reproduce.run_name("peg", "full", 42, longer.suffix) == "rep-peg-full-s42-steps12000"
     assert reproduce.options(["--steps", "12000", "--results", "r"]).results == "r"
+    with pytest.raises(SystemExit):
+        reproduce.options(["--small", "--steps", "12000"])
 
 
 def test_reproduce_plan_puts_whole_ladders_first():
