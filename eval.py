@@ -1,7 +1,7 @@
 """Evaluate a policy on a task with a fixed trial count and fixed seeds: success k/N.
 
     python eval.py --task peg                    # newest checkpoint trained on peg, 50 trials
-    python eval.py --task peg --policy expert    # reference rows: expert, random
+    python eval.py --task peg --policy expert    # reference rows: expert, blind, random
     python eval.py --task peg --dim --trials 20 --ckpt runs/peg-full-tiny/ckpt.pt
 
 The model policy predicts a block (video, touch, action chunk), executes the chunk (or its first
@@ -367,7 +367,8 @@ def lockstep(indices: list, parallel: int, task, policy, dim, model, execute, st
             act.reset(seed_base + i)
             act.decode = video_path is not None and i == 0
         else:
-            fn = envs.expert_policy(env) if policy == "expert" else random_policy(seed_base + i)
+            fn = (envs.expert_policy(env, blind=policy == "blind") if policy != "random"
+                  else random_policy(seed_base + i))
             act = StepPolicy(fn)
         if i == 0 and video_path:
             records.append(contact_record(0, info, obs, obs))
@@ -416,7 +417,8 @@ def lockstep(indices: list, parallel: int, task, policy, dim, model, execute, st
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--task", default="peg")
-    p.add_argument("--policy", default="model", choices=["model", "expert", "random"])
+    p.add_argument("--policy", default="model", choices=["model", "expert", "blind", "random"],
+                   help="blind: the expert with nominal values for what only touch reveals")
     p.add_argument("--ckpt", help="default: the newest runs/*/ckpt.pt trained on --task")
     p.add_argument("--trials", type=int, default=50)
     p.add_argument("--dim", action="store_true", help="dim light and camera noise")
@@ -458,7 +460,7 @@ def main(argv=None):
         if ckpt_path is None or not os.path.exists(ckpt_path):
             print(f"no checkpoint trained on {args.task!r} under {RUN_DIR}/: run\n"
                   f"    python train.py --tiny --tasks {args.task}\n"
-                  f"or pass --ckpt PATH (or --policy expert|random)", file=sys.stderr)
+                  f"or pass --ckpt PATH (or --policy expert|blind|random)", file=sys.stderr)
             return 1
         ckpt = load_checkpoint(ckpt_path)
         check_trained_on(ckpt, ckpt_path, args.task)

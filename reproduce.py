@@ -258,6 +258,42 @@ def endings(ckpt_path, trials):
                       size=model.cfg.image_size, seed_base=VALIDATION_SEED_BASE)
 
 
+def by_hidden(task, root=RESULTS_DIR, trials=EVAL_TRIALS, bins=3):
+    """Where a task's runs succeed: each recorded run's evaluation successes by the hidden
+    variables of the evaluation seeds, per category, or per quantile bin of the magnitude (a
+    signed offset or tilt is as hard either way). A policy that reads touch should lose little
+    where the hidden value is large; one that plays the average loses most there.
+    The scripted expert and its touch-blind twin (`eval.py --policy blind`) are the first rows:
+    where the blind one fails is where touch must tell.
+    {variable: {"bins": labels, "trials": per bin, "runs": {"<variant>-s<seed>": per bin}}}."""
+    import envs
+    from eval import EVAL_SEED_BASE, run_trials
+
+    env, hidden = envs.make(task), []
+    for i in range(trials):
+        env.reset(seed=EVAL_SEED_BASE + i)
+        hidden.append(env.hidden())
+    runs = {policy: [t["success"] for t in run_trials(task, policy, trials, False)]
+            for policy in ("expert", "blind")}
+    runs |= {f"{r['variant']}-s{r['seed']}": r["eval"][:trials] for r in load_records(root)
+             if r["task"] == task and len(r["eval"]) >= trials}
+    out = {}
+    for name, first in hidden[0].items():
+        x = np.array([h[name] for h in hidden])
+        if isinstance(first, (int, np.integer)):
+            values = sorted(set(x.tolist()))
+            group, labels = np.searchsorted(values, x), [f"{name} {v}" for v in values]
+        else:
+            edges = np.quantile(np.abs(x), np.arange(1, bins) / bins)
+            group = np.digitize(np.abs(x), edges)
+            bounds = [0.0, *edges.tolist(), float(np.abs(x).max())]
+            labels = [f"|{name}| {lo:.4g}-{hi:.4g}" for lo, hi in zip(bounds, bounds[1:])]
+        count = lambda ok: np.bincount(group, np.asarray(ok, float), len(labels)).astype(int)
+        out[name] = {"bins": labels, "trials": np.bincount(group, minlength=len(labels)).tolist(),
+                     "runs": {run_: count(ok).tolist() for run_, ok in runs.items()}}
+    return out
+
+
 ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "grip")
 GRIP_EVENT = CHANGE_EVENT  # normalised grip change that counts as closing or opening (range 2)
 
@@ -784,7 +820,7 @@ def options(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("command", nargs="?", default="sweep",
                    choices=("sweep", "report", "reliance", "misalignment", "agreement",
-                            "endings", "offline", "attention", "grip-by-noise"))
+                            "endings", "offline", "attention", "grip-by-noise", "by-hidden"))
     p.add_argument("--tasks", help="comma-separated (default: every needs_touch task, then the "
                    "control task)")
     p.add_argument("--variants", default=",".join(VARIANT_ORDER),
@@ -803,7 +839,8 @@ def options(argv=None):
     p.add_argument("--report-to", default="RESULTS.md")
     p.add_argument("--small", action="store_true", help="a task, two variants, a few steps")
     p.add_argument("--ckpt", help="reliance, endings, offline, attention: the checkpoint")
-    p.add_argument("--out", help="reliance, endings, offline, attention: the JSON to write")
+    p.add_argument("--out", help="reliance, endings, offline, attention, by-hidden: the JSON to "
+                   "write")
     p.add_argument("--episodes", type=int, default=30, help="offline, attention: held-out demos")
     p.add_argument("--touch", choices=("observed", "rest", "future-truth", "future-held"),
                    default="observed", help="offline: the observed touch, or an intervention")
@@ -854,6 +891,24 @@ def main(argv=None):
             with open(opts.out, "w") as f:
                 json.dump(res, f, indent=1)
         print(json.dumps(res))
+    elif opts.command == "by-hidden":
+        res = {task: by_hidden(task, opts.results, opts.trials)
+               for task in (opts.tasks or "peg").split(",")}
+        for task, variables in res.items():
+            for name, v in variables.items():
+                print(f"{task}: evaluation successes by {name}, of " +
+                      " / ".join(map(str, v["trials"])) + " trials: " + " / ".join(v["bins"]))
+                rows, seeds = dict(v["runs"]), {}
+                for run_, counts in v["runs"].items():
+                    seeds.setdefault(run_.split("-s")[0], []).append(counts)
+                rows |= {f"{k} (all seeds)": np.sum(c, 0).tolist() for k, c in seeds.items()
+                         if len(c) > 1}
+                for run_, counts in rows.items():
+                    print(f"  {run_:24s} " + " ".join(f"{c:3d}" for c in counts) +
+                          f"  = {sum(counts)}")
+        if opts.out:
+            with open(opts.out, "w") as f:
+                json.dump(res, f, indent=1)
     elif opts.command == "misalignment":
         import envs
 

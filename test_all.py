@@ -1556,6 +1556,15 @@ def test_eval_of_the_expert_writes_a_contact_timeline(workdir):
     _png(workdir / "runs" / "rollout-peg-expert-contact.png")
 
 
+def test_the_blind_policy_is_the_expert_with_the_nominal_grasp():
+    """`--policy blind` misses the socket on the first evaluation seed, where the expert, which
+    knows where the plug sits on the pads, inserts it."""
+    from eval import run_trials
+
+    assert [[t["success"] for t in run_trials("peg", policy, 1, False)]
+            for policy in ("expert", "blind")] == [[True], [False]]
+
+
 def test_paired_bootstrap_is_paired_and_exact_on_its_point_estimate():
     import reproduce
 
@@ -1649,6 +1658,38 @@ def test_report_keeps_the_control_task_out_of_the_suite(workdir):
     assert "| pick (control) | " in text and "| full - rgb | pick (control) |" in text
     (suite,) = [line for line in text.splitlines() if line.startswith("| full - rgb | suite")]
     assert suite.endswith("| 2 x 40 |")  # peg's and sort's 20 trials a seed, not pick's too
+
+
+def test_by_hidden_splits_each_run_by_the_hidden_values_of_its_seeds(workdir, monkeypatch):
+    """Successes per bin of |offset| and |tilt| on the evaluation seeds: each bin counts the
+    trials whose hidden value falls in it, with the expert and its touch-blind twin run on the
+    same seeds as reference rows (stood in for here: their episodes take a minute)."""
+    import envs
+    import eval as evaluation
+    import reproduce
+
+    asked = []
+    def fake_trials(task, policy, trials, dim):
+        asked.append((task, policy, trials))
+        return [{"success": policy == "expert" or i == 0} for i in range(trials)]
+    monkeypatch.setattr(evaluation, "run_trials", fake_trials)
+    os.makedirs("res/runs")
+    ok = np.array([True, False, True, True, False, True])
+    with open(reproduce.record_path("peg", "full", 42, root="res"), "w") as f:
+        json.dump({"task": "peg", "variant": "full", "seed": 42, "eval": ok.tolist()}, f)
+    res = reproduce.by_hidden("peg", "res", trials=6, bins=2)
+    env = envs.make("peg")
+    offsets = []
+    for i in range(6):
+        env.reset(seed=evaluation.EVAL_SEED_BASE + i)
+        offsets.append(abs(env.hidden()["offset"]))
+    small = np.array(offsets) <= np.median(offsets)
+    assert asked == [("peg", "expert", 6), ("peg", "blind", 6)]
+    assert set(res) == {"offset", "tilt"} and res["offset"]["trials"] == [3, 3]
+    runs = res["offset"]["runs"]
+    assert runs["full-s42"] == [ok[small].sum(), ok[~small].sum()]
+    assert runs["expert"] == [3, 3] and runs["blind"] == [int(small[0]), int(not small[0])]
+    assert sum(res["tilt"]["runs"]["full-s42"]) == ok.sum()
 
 
 def test_agreement_is_rewritten_when_the_ladder_grows(workdir, monkeypatch):
