@@ -50,11 +50,13 @@ def plan(tasks, variants, seeds):
 
 def code_commit() -> str:
     """The checked-out commit of this folder, '+dirty' with uncommitted changes to tracked
-    files, or 'unknown' outside git: which code a record's run used."""
+    files outside results/ (a sibling run's report is no code), or 'unknown' outside git:
+    which code a record's run used."""
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, check=True,
                               capture_output=True, text=True).stdout.strip()
-        dirty = subprocess.run(["git", "diff", "--quiet", "HEAD"], cwd=HERE).returncode != 0
+        dirty = subprocess.run(["git", "diff", "--quiet", "HEAD", "--", ".",
+                                f":(exclude){RESULTS_DIR}"], cwd=HERE).returncode != 0
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return head + ("+dirty" if dirty else "")
