@@ -267,6 +267,11 @@ def _resting_gel(height, width):
     return _gel_pixels(np.zeros((TAXELS, TAXELS)), np.zeros(2), height, width)
 
 
+def resting_tactile(height, width):
+    """The touch observation (H, W, 3) with nothing in contact: both pads' resting gels."""
+    return np.concatenate([_resting_gel(height, width // 2)] * 2, axis=1)
+
+
 def _gel_pixels(depth, shear_px, height, width):
     h = cv2.resize(depth.astype(np.float32) / DEPTH_REF_M, (width, height),
                    interpolation=cv2.INTER_LINEAR)

@@ -25,8 +25,10 @@ from tqdm import tqdm
 from proxy import phi
 from tactile_wam import RUN_DIR, load_checkpoint, model_from_checkpoint, normalize, tokenize
 
+TOUCH_INPUTS = ("observed", "frozen", "swapped", "rest")  # what the model is shown as touch (--touch)
 EVAL_SEED_BASE = 7_000_000  # trial i resets with seed EVAL_SEED_BASE + i; demos never use these
 VALIDATION_SEED_BASE = 8_000_000  # for choices such as EMA or raw weights, never the eval seeds
+SWAP_SEED_SHIFT = 500_000  # touch="swapped": trial i shows the first touch of seed + this + i
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple:
@@ -71,11 +73,18 @@ class WAMPolicy:
     past as training windows give: up to C - 1 blocks of 4 L frames, one frame every `stride`
     control steps (paper Sec. 5; ManiFeel executes 8 of 24 actions, then replans). Training
     windows start at every step, so each such context is one the model was trained on.
+
+    `touch` is what the model is shown as touch, a test-time ablation: "observed"; "frozen",
+    the episode's first touch at every step (what the grasp shows, none of the contacts that
+    follow); "swapped", another episode's first touch at every step (a grasp as familiar, but
+    not this one); "rest", the resting gel at every step (no touch at all).
     """
 
     def __init__(self, model, instruction: str, execute: int | None = None,
                  steps: int | None = None, use_cache: bool = True, decode: bool = False,
-                 noise_scale: float = 1.0):
+                 noise_scale: float = 1.0, touch: str = "observed"):
+        if touch not in TOUCH_INPUTS:
+            raise ValueError(f"touch must be one of {TOUCH_INPUTS}, got {touch!r}")
         cfg = model.cfg
         self.model, self.cfg = model, cfg
         self.k = cfg.actions_per_block
@@ -87,14 +96,19 @@ class WAMPolicy:
         self.span = self.stride * cfg.frames_per_block  # control steps per block
         self.steps, self.use_cache, self.decode = steps, use_cache, decode
         self.noise_scale = noise_scale  # times the initial noise; 0 integrates from the mean
+        self.touch = touch
         self.text = tokenize([instruction], cfg.text_len)
 
-    def reset(self, seed: int):
+    def reset(self, seed: int, held_touch: np.ndarray | None = None):
+        """A new trial; `held_touch` is the frame that touch="swapped" shows at every step."""
+        if (self.touch == "swapped") != (held_touch is not None):
+            raise ValueError('held_touch is the frame that touch="swapped" shows, and only it')
         self.obs, self.queue, self.planned_at = [], [], 0
         self.generator = torch.Generator().manual_seed(seed)
         self.predicted = None  # decoded (rgb, tactile) frames of the current block, for videos
         self.bias = 0.0  # the touch bias b of the current block
         self.phi_pred = None  # Phi of the decoded predicted touch, one row per control step
+        self.held_touch = held_touch
 
     def __call__(self, obs: dict) -> np.ndarray:
         """One trial alone: observe, replan when the queue is empty, act."""
@@ -104,6 +118,14 @@ class WAMPolicy:
         return self.act()
 
     def observe(self, obs: dict):
+        if self.touch == "rest" and self.held_touch is None:
+            import envs
+
+            self.held_touch = envs.resting_tactile(*obs["tactile"].shape[:2])
+        elif self.touch == "frozen" and self.held_touch is None:
+            self.held_touch = obs["tactile"]
+        if self.touch != "observed":
+            obs = {**obs, "tactile": self.held_touch}
         self.obs.append(obs)
 
     def needs_plan(self) -> bool:
@@ -247,7 +269,8 @@ class StepPolicy:
 
 def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execute=None,
                steps=None, video_path=None, size=(32, 64), seed_base=EVAL_SEED_BASE,
-               parallel: int = 50, noise_scale: float = 1.0, workers: int = 1) -> list:
+               parallel: int = 50, noise_scale: float = 1.0, workers: int = 1,
+               touch: str = "observed") -> list:
     """Run `trials` episodes on seeds seed_base + i; returns per-trial outcome dicts.
 
     `parallel` environments run in lockstep; at each control step every model trial that must
@@ -261,7 +284,8 @@ def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execu
     of one torch thread each, which share `parallel` between them: the envs step on every core
     while the model plans, and the outcomes stay those of one process (tested).
     """
-    args = (task, policy, dim, model, execute, steps, video_path, size, seed_base, noise_scale)
+    args = (task, policy, dim, model, execute, steps, video_path, size, seed_base, noise_scale,
+            touch)
     workers = max(1, min(workers, trials))
     with tqdm(total=trials, desc=f"eval {task} {policy}", leave=False) as bar:
         if workers == 1:
@@ -346,7 +370,7 @@ def shard(messages, w: int, indices: list, parallel: int, args: tuple):
 
 
 def lockstep(indices: list, parallel: int, task, policy, dim, model, execute, steps, video_path,
-             size, seed_base, noise_scale, done) -> tuple:
+             size, seed_base, noise_scale, touch, done) -> tuple:
     """The trials `indices` in `parallel` envs stepped side by side (see run_trials): returns
     ({i: outcome}, the contact records of trial 0 when it is among them and filmed)."""
     import cv2
@@ -356,6 +380,7 @@ def lockstep(indices: list, parallel: int, task, policy, dim, model, execute, st
     slots = [envs.make(task, dim=dim, rgb_size=size, tactile_size=size)
              for _ in range(max(1, min(parallel, len(indices))))]
     instruction = slots[0].instruction
+    donor = envs.make(task, rgb_size=size, tactile_size=size) if touch == "swapped" else None
     results, writer, records = {}, None, []
     queue, active = list(indices), []
 
@@ -363,8 +388,11 @@ def lockstep(indices: list, parallel: int, task, policy, dim, model, execute, st
         i = queue.pop(0)
         obs, info = env.reset(seed=seed_base + i)
         if policy == "model":
-            act = WAMPolicy(model, instruction, execute, steps, noise_scale=noise_scale)
-            act.reset(seed_base + i)
+            act = WAMPolicy(model, instruction, execute, steps, noise_scale=noise_scale,
+                            touch=touch)
+            other = (donor.reset(seed=seed_base + SWAP_SEED_SHIFT + i)[0]["tactile"]
+                     if touch == "swapped" else None)
+            act.reset(seed_base + i, other)
             act.decode = video_path is not None and i == 0
         else:
             fn = (envs.expert_policy(env, blind=policy == "blind") if policy != "random"
@@ -409,7 +437,7 @@ def lockstep(indices: list, parallel: int, task, policy, dim, model, execute, st
                     active.append(start(trial["env"]))
     if writer is not None:
         writer.release()
-    for env in slots:
+    for env in slots + [donor] * (donor is not None):
         env.close()
     return results, records
 
@@ -439,6 +467,10 @@ def main(argv=None):
     p.add_argument("--workers", type=int, default=len(os.sched_getaffinity(0)),
                    help="processes of one thread each, the trials dealt out between them "
                         "(default: one per core); outcomes are the same at any value")
+    p.add_argument("--touch", default="observed", choices=TOUCH_INPUTS,
+                   help="what the model is shown as touch (a test-time ablation): frozen at "
+                        "the episode's first frame, another episode's first frame, or the "
+                        "resting gel")
     p.add_argument("--validation", action="store_true",
                    help=f"seeds {VALIDATION_SEED_BASE} + i instead of the evaluation seeds")
     args = p.parse_args(argv)
@@ -447,6 +479,9 @@ def main(argv=None):
     if args.task not in envs.TASKS:
         raise ValueError(f"--task {args.task!r} is unknown; valid tasks: "
                          f"{', '.join(sorted(envs.TASKS))}")
+    if args.touch != "observed" and args.policy != "model":
+        raise ValueError(f"--touch {args.touch} ablates a model's input; --policy "
+                         f"{args.policy} reads the simulator, not touch images")
     if args.workers < 1 or args.parallel < 1:
         raise ValueError(f"--workers and --parallel must be >= 1, got {args.workers} and "
                          f"{args.parallel}")
@@ -475,12 +510,13 @@ def main(argv=None):
     suffix = (f"{args.task}-{name}{'-dim' if args.dim else ''}"
               f"{f'-x{args.execute}' if args.execute else ''}"
               f"{f'-noise{args.noise_scale:g}' if args.noise_scale != 1 else ''}"
+              f"{f'-touch-{args.touch}' if args.touch != 'observed' else ''}"
               f"{'-val' if args.validation else ''}")
     video = None if args.no_video else os.path.join(out_dir, f"rollout-{suffix}.mp4")
     os.makedirs(out_dir, exist_ok=True)
     results = run_trials(args.task, args.policy, args.trials, args.dim, model, args.execute,
                          args.steps, video, size, seed_base, args.parallel, args.noise_scale,
-                         args.workers)
+                         args.workers, args.touch)
     k, n = sum(r["success"] for r in results), len(results)
     lo, hi = wilson(k, n)
     line = f"{args.task}: {k}/{n} ({100 * k / n:.0f}%, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%)"
@@ -490,7 +526,7 @@ def main(argv=None):
         execute = (args.execute or model.cfg.execute) if model else None
         json.dump({"task": args.task, "policy": args.policy, "dim": args.dim, "summary": line,
                    "execute": execute, "validation": args.validation,
-                   "noise_scale": args.noise_scale,
+                   "noise_scale": args.noise_scale, "touch": args.touch,
                    "successes": k, "trials": n, "ckpt": args.ckpt, "results": results}, f,
                   indent=1)
     print(f"wrote {out}" + (f" and {video}" if video else ""))

@@ -16,6 +16,7 @@ variant of that seed, so variants compare paired: same data, same evaluation see
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -266,7 +267,8 @@ def by_hidden(task, root=RESULTS_DIR, trials=EVAL_TRIALS, bins=3):
     signed offset or tilt is as hard either way). A policy that reads touch should lose little
     where the hidden value is large; one that plays the average loses most there.
     The scripted expert and its touch-blind twin (`eval.py --policy blind`) are the first rows:
-    where the blind one fails is where touch must tell.
+    where the blind one fails is where touch must tell. A run's touch ablations
+    (`touch-ablation`), where measured, follow as "<variant>-s<seed> <ablation>".
     {variable: {"bins": labels, "trials": per bin, "runs": {"<variant>-s<seed>": per bin}}}."""
     import envs
     from eval import EVAL_SEED_BASE, run_trials
@@ -279,6 +281,14 @@ def by_hidden(task, root=RESULTS_DIR, trials=EVAL_TRIALS, bins=3):
             for policy in ("expert", "blind")}
     runs |= {f"{r['variant']}-s{r['seed']}": r["eval"][:trials] for r in load_records(root)
              if r["task"] == task and len(r["eval"]) >= trials}
+    for r in load_records(root):  # the touch ablations of a run, where measured
+        for touch in TOUCH_ABLATIONS:
+            path = ablation_path(task, r["variant"], r["seed"], touch, root)
+            if r["task"] == task and os.path.exists(path):
+                with open(path) as f:
+                    ok = [t["success"] for t in json.load(f)["results"]]
+                if len(ok) >= trials:
+                    runs[f"{r['variant']}-s{r['seed']} {touch}"] = ok[:trials]
     out = {}
     for name, first in hidden[0].items():
         x = np.array([h[name] for h in hidden])
@@ -294,6 +304,66 @@ def by_hidden(task, root=RESULTS_DIR, trials=EVAL_TRIALS, bins=3):
         out[name] = {"bins": labels, "trials": np.bincount(group, minlength=len(labels)).tolist(),
                      "runs": {run_: count(ok).tolist() for run_, ok in runs.items()}}
     return out
+
+
+TOUCH_ABLATIONS = ("frozen", "swapped", "rest")  # eval.py --touch: what the model is shown
+
+
+def ablation_path(task, variant, seed, touch, root=RESULTS_DIR):
+    return os.path.join(root, "touch-ablation", f"{task}-{variant}-s{seed}-{touch}.json")
+
+
+def touch_ablation(opts):
+    """Does a touch run use touch in closed loop, and which touch? Each recorded touch run whose
+    checkpoint is on disk is evaluated again on its evaluation seeds, shown as touch the
+    episode's first frame at every step (frozen: the grasp, no later contact), another
+    episode's first frame (swapped: a familiar grasp, not this one) or the resting gel (rest),
+    as `eval.py --touch`. One JSON per run and ablation (skipped when written).
+    Returns {(task, variant): {"observed" or ablation: {training seed: (trials,) bool}}}."""
+    import eval as evaluation
+
+    tasks = opts.tasks.split(",") if opts.tasks else None
+    out = {}
+    for r in load_records(opts.results):
+        if (r["variant"] == "rgb" or r["variant"] not in opts.variants.split(",")
+                or r["seed"] not in opts.seeds or (tasks and r["task"] not in tasks)
+                or not os.path.exists(r["ckpt"])):
+            continue
+        runs = out.setdefault((r["task"], r["variant"]), {})
+        runs.setdefault("observed", {})[r["seed"]] = np.array(r["eval"][:opts.trials])
+        for touch in TOUCH_ABLATIONS:
+            path = ablation_path(r["task"], r["variant"], r["seed"], touch, opts.results)
+            if not os.path.exists(path):
+                os.makedirs(os.path.dirname(path), exist_ok=True)
+                evaluation.main(["--task", r["task"], "--ckpt", r["ckpt"], "--trials",
+                                 str(opts.trials), "--touch", touch, "--no-video",
+                                 "--workers", str(opts.workers), "--out", path])
+            with open(path) as f:
+                runs.setdefault(touch, {})[r["seed"]] = np.array(
+                    [t["success"] for t in json.load(f)["results"]])
+    return out
+
+
+def touch_ablation_lines(res) -> list:
+    """Markdown: successes under each ablation and its paired difference from observed touch."""
+    lines = ["| task | variant | seeds | observed | " +
+             " | ".join(f"{t} (minus observed, points)" for t in TOUCH_ABLATIONS) + " |",
+             "|---|---|---|---|" + "---|" * len(TOUCH_ABLATIONS)]
+    for (task, variant), runs in sorted(res.items()):
+        seeds = sorted(set.intersection(*(set(v) for v in runs.values())))
+        if not seeds:
+            continue
+        total = lambda t: int(sum(runs[t][s].sum() for s in seeds))
+        cells = []
+        for t in TOUCH_ABLATIONS:
+            d = paired_bootstrap({s: runs[t][s] for s in seeds},
+                                 {s: runs["observed"][s] for s in seeds})
+            cells.append(f"{total(t)} ({100 * d['diff']:+.1f}, {100 * d['lo']:+.1f} to "
+                         f"{100 * d['hi']:+.1f})")
+        n = sum(len(runs["observed"][s]) for s in seeds)
+        lines.append(f"| {task} | {variant} | {','.join(map(str, seeds))} | "
+                     f"{total('observed')} of {n} | " + " | ".join(cells) + " |")
+    return lines
 
 
 ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "grip")
@@ -822,7 +892,8 @@ def options(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("command", nargs="?", default="sweep",
                    choices=("sweep", "report", "reliance", "misalignment", "agreement",
-                            "endings", "offline", "attention", "grip-by-noise", "by-hidden"))
+                            "endings", "offline", "attention", "grip-by-noise", "by-hidden",
+                            "touch-ablation"))
     p.add_argument("--tasks", help="comma-separated (default: every needs_touch task, then the "
                    "control task)")
     p.add_argument("--variants", default=",".join(VARIANT_ORDER),
@@ -902,7 +973,7 @@ def main(argv=None):
                       " / ".join(map(str, v["trials"])) + " trials: " + " / ".join(v["bins"]))
                 rows, seeds = dict(v["runs"]), {}
                 for run_, counts in v["runs"].items():
-                    seeds.setdefault(run_.split("-s")[0], []).append(counts)
+                    seeds.setdefault(re.sub(r"-s\d+", "", run_), []).append(counts)
                 rows |= {f"{k} (all seeds)": np.sum(c, 0).tolist() for k, c in seeds.items()
                          if len(c) > 1}
                 for run_, counts in rows.items():
@@ -911,6 +982,13 @@ def main(argv=None):
         if opts.out:
             with open(opts.out, "w") as f:
                 json.dump(res, f, indent=1)
+    elif opts.command == "touch-ablation":
+        res = touch_ablation(opts)
+        text = "\n".join(touch_ablation_lines(res))
+        print(text)
+        if opts.out:
+            with open(opts.out, "w") as f:
+                f.write(text + "\n")
     elif opts.command == "misalignment":
         import envs
 

@@ -1192,6 +1192,34 @@ def test_policy_window_ends_now_and_keeps_the_past():
     assert calls == [0, 2, 4, 6]  # replans after each executed prefix of 2
 
 
+def test_touch_ablations_show_the_model_the_first_touch_or_the_resting_gel():
+    import envs
+    from eval import WAMPolicy
+
+    for task, holds in (("peg", True), ("lift", False)):  # the plug starts in hand, the box not
+        obs, _ = envs.make(task, rgb_size=(32, 64), tactile_size=(32, 64)).reset(seed=0)
+        assert np.array_equal(obs["tactile"], envs.resting_tactile(32, 64)) != holds
+    model = TactileWAM(Config.preset("tiny")).eval()
+    frames = [np.full((32, 64, 3), t, np.uint8) for t in range(6)]
+    seen, donor = {}, np.full((32, 64, 3), 9, np.uint8)
+    for touch in ("observed", "frozen", "swapped", "rest"):
+        policy = WAMPolicy(model, "insert the peg", touch=touch)
+        policy.reset(0, donor if touch == "swapped" else None)
+        for t, frame in enumerate(frames):
+            policy.observe({"rgb": frames[0], "tactile": frame, "state": np.zeros(8, np.float32)})
+        block, ctx = policy.context()
+        seen[touch] = ctx["tactile"][0, :, :, 0, 0].tolist()  # (frames, channels)
+    n = len(seen["observed"])
+    assert seen["observed"] == [[t] * 3 for t in range(6 - n, 6)]  # the window ends now
+    assert seen["frozen"] == [[0] * 3] * n
+    assert seen["swapped"] == [[9] * 3] * n
+    assert seen["rest"] == [envs.resting_tactile(32, 64)[0, 0].tolist()] * n
+    with pytest.raises(ValueError, match="touch must be one of"):
+        WAMPolicy(model, "insert the peg", touch="held")
+    with pytest.raises(ValueError, match="held_touch"):
+        WAMPolicy(model, "insert the peg", touch="swapped").reset(0)
+
+
 def test_lockstep_evaluation_matches_one_trial_at_a_time():
     from eval import run_trials
 
@@ -1603,6 +1631,19 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
     assert reproduce.main(args) == 0
     assert os.path.getmtime("res/runs/peg-full-s42.json") == stamp
 
+    # Closed-loop touch ablations of the touch run: one evaluation each, kept and reused.
+    assert reproduce.main(["touch-ablation", *args, "--out", "ablation.md"]) == 0
+    for touch in reproduce.TOUCH_ABLATIONS:
+        with open(reproduce.ablation_path("peg", "full", 42, touch, "res")) as f:
+            done = json.load(f)
+        assert done["touch"] == touch and done["trials"] == 2
+    (row,) = [x for x in (workdir / "ablation.md").read_text().splitlines() if "| peg |" in x]
+    k = sum(records["full"]["eval"])
+    assert row.startswith(f"| peg | full | 42 | {k} of 2 | ")
+    stamp = os.path.getmtime(reproduce.ablation_path("peg", "full", 42, "rest", "res"))
+    assert reproduce.main(["touch-ablation", *args]) == 0
+    assert os.path.getmtime(reproduce.ablation_path("peg", "full", 42, "rest", "res")) == stamp
+
     # The diagnostics on the small run's checkpoint: how trials end, the latent certificate.
     import bench
     from eval import VALIDATION_SEED_BASE
@@ -1677,6 +1718,10 @@ def test_by_hidden_splits_each_run_by_the_hidden_values_of_its_seeds(workdir, mo
     ok = np.array([True, False, True, True, False, True])
     with open(reproduce.record_path("peg", "full", 42, root="res"), "w") as f:
         json.dump({"task": "peg", "variant": "full", "seed": 42, "eval": ok.tolist()}, f)
+    frozen = ok & np.array([True, True, False, True, True, True])
+    os.makedirs("res/touch-ablation")
+    with open(reproduce.ablation_path("peg", "full", 42, "frozen", "res"), "w") as f:
+        json.dump({"results": [{"success": bool(x)} for x in frozen]}, f)
     res = reproduce.by_hidden("peg", "res", trials=6, bins=2)
     env = envs.make("peg")
     offsets = []
@@ -1688,6 +1733,7 @@ def test_by_hidden_splits_each_run_by_the_hidden_values_of_its_seeds(workdir, mo
     assert set(res) == {"offset", "tilt"} and res["offset"]["trials"] == [3, 3]
     runs = res["offset"]["runs"]
     assert runs["full-s42"] == [ok[small].sum(), ok[~small].sum()]
+    assert runs["full-s42 frozen"] == [frozen[small].sum(), frozen[~small].sum()]
     assert runs["expert"] == [3, 3] and runs["blind"] == [int(small[0]), int(not small[0])]
     assert sum(res["tilt"]["runs"]["full-s42"]) == ok.sum()
 
