@@ -25,7 +25,7 @@ from tqdm import tqdm
 from proxy import phi
 from tactile_wam import RUN_DIR, load_checkpoint, model_from_checkpoint, normalize, tokenize
 
-TOUCH_INPUTS = ("observed", "frozen", "swapped", "rest")  # what the model is shown as touch (--touch)
+TOUCH_INPUTS = ("observed", "frozen", "swapped", "rest")  # what the model is shown (--touch)
 EVAL_SEED_BASE = 7_000_000  # trial i resets with seed EVAL_SEED_BASE + i; demos never use these
 VALIDATION_SEED_BASE = 8_000_000  # for choices such as EMA or raw weights, never the eval seeds
 SWAP_SEED_SHIFT = 500_000  # touch="swapped": trial i shows the first touch of seed + this + i

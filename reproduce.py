@@ -268,10 +268,12 @@ def by_hidden(task, root=RESULTS_DIR, trials=EVAL_TRIALS, bins=3):
     where the hidden value is large; one that plays the average loses most there.
     The scripted expert and its touch-blind twin (`eval.py --policy blind`) are the first rows:
     where the blind one fails is where touch must tell. A run's touch ablations
-    (`touch-ablation`), where measured, follow as "<variant>-s<seed> <ablation>".
+    (`touch-ablation`), where measured, follow as "<variant>-s<seed> <ablation>"; swapped runs
+    are also split, beside their observed twins, by how far the shown grasp's value is from
+    the true one ("<variable> shown - true").
     {variable: {"bins": labels, "trials": per bin, "runs": {"<variant>-s<seed>": per bin}}}."""
     import envs
-    from eval import EVAL_SEED_BASE, run_trials
+    from eval import EVAL_SEED_BASE, SWAP_SEED_SHIFT, run_trials
 
     env, hidden = envs.make(task), []
     for i in range(trials):
@@ -289,10 +291,17 @@ def by_hidden(task, root=RESULTS_DIR, trials=EVAL_TRIALS, bins=3):
                     ok = [t["success"] for t in json.load(f)["results"]]
                 if len(ok) >= trials:
                     runs[f"{r['variant']}-s{r['seed']} {touch}"] = ok[:trials]
-    out = {}
-    for name, first in hidden[0].items():
-        x = np.array([h[name] for h in hidden])
-        if isinstance(first, (int, np.integer)):
+    out, shown = {}, []
+    swapped = {k: v for k, v in runs.items() if k.endswith(" swapped")}
+    if swapped:  # the grasp each swapped trial was shown (eval.SWAP_SEED_SHIFT)
+        for i in range(trials):
+            env.reset(seed=EVAL_SEED_BASE + SWAP_SEED_SHIFT + i)
+            shown.append(env.hidden())
+
+    def split(name, x, rows):
+        if x.dtype.kind == "b":  # whether a category was shown right
+            group, labels = x.astype(int), [f"{name}: same", f"{name}: different"]
+        elif x.dtype.kind in "iu":  # a category
             values = sorted(set(x.tolist()))
             group, labels = np.searchsorted(values, x), [f"{name} {v}" for v in values]
         else:
@@ -301,8 +310,19 @@ def by_hidden(task, root=RESULTS_DIR, trials=EVAL_TRIALS, bins=3):
             bounds = [0.0, *edges.tolist(), float(np.abs(x).max())]
             labels = [f"|{name}| {lo:.4g}-{hi:.4g}" for lo, hi in zip(bounds, bounds[1:])]
         count = lambda ok: np.bincount(group, np.asarray(ok, float), len(labels)).astype(int)
-        out[name] = {"bins": labels, "trials": np.bincount(group, minlength=len(labels)).tolist(),
-                     "runs": {run_: count(ok).tolist() for run_, ok in runs.items()}}
+        return {"bins": labels, "trials": np.bincount(group, minlength=len(labels)).tolist(),
+                "runs": {run_: count(ok).tolist() for run_, ok in rows.items()}}
+
+    for name in hidden[0]:
+        x = np.array([h[name] for h in hidden])
+        out[name] = split(name, x, runs)
+        if swapped:  # does a swapped run fail as far as the grasp it was shown is wrong?
+            y = np.array([h[name] for h in shown])
+            wrong = (x != y) if x.dtype.kind in "iub" else x - y
+            rows = {}
+            for k, ok in swapped.items():
+                rows |= {k.removesuffix(" swapped"): runs[k.removesuffix(" swapped")], k: ok}
+            out[f"{name} shown - true"] = split(f"{name} shown - true", wrong, rows)
     return out
 
 
@@ -318,20 +338,29 @@ def touch_ablation(opts):
     checkpoint is on disk is evaluated again on its evaluation seeds, shown as touch the
     episode's first frame at every step (frozen: the grasp, no later contact), another
     episode's first frame (swapped: a familiar grasp, not this one) or the resting gel (rest),
-    as `eval.py --touch`. One JSON per run and ablation (skipped when written).
+    as `eval.py --touch`. One JSON per run and ablation (skipped when written). Where every
+    evaluation episode starts with nothing in contact, the first frame is the resting gel, so
+    frozen and swapped show what rest shows and only rest is run.
     Returns {(task, variant): {"observed" or ablation: {training seed: (trials,) bool}}}."""
+    import envs
     import eval as evaluation
 
     tasks = opts.tasks.split(",") if opts.tasks else None
-    out = {}
+    out, at_rest = {}, {}
     for r in load_records(opts.results):
         if (r["variant"] == "rgb" or r["variant"] not in opts.variants.split(",")
                 or r["seed"] not in opts.seeds or (tasks and r["task"] not in tasks)
                 or not os.path.exists(r["ckpt"])):
             continue
+        if r["task"] not in at_rest:
+            env = envs.make(r["task"])
+            first = [env.reset(seed=evaluation.EVAL_SEED_BASE + i)[0]["tactile"]
+                     for i in range(opts.trials)]
+            at_rest[r["task"]] = all(np.array_equal(f, envs.resting_tactile(*f.shape[:2]))
+                                     for f in first)
         runs = out.setdefault((r["task"], r["variant"]), {})
         runs.setdefault("observed", {})[r["seed"]] = np.array(r["eval"][:opts.trials])
-        for touch in TOUCH_ABLATIONS:
+        for touch in ("rest",) if at_rest[r["task"]] else TOUCH_ABLATIONS:
             path = ablation_path(r["task"], r["variant"], r["seed"], touch, opts.results)
             if not os.path.exists(path):
                 os.makedirs(os.path.dirname(path), exist_ok=True)
@@ -356,6 +385,9 @@ def touch_ablation_lines(res) -> list:
         total = lambda t: int(sum(runs[t][s].sum() for s in seeds))
         cells = []
         for t in TOUCH_ABLATIONS:
+            if t not in runs:
+                cells.append("= rest")  # the episodes start at rest: the same frames
+                continue
             d = paired_bootstrap({s: runs[t][s] for s in seeds},
                                  {s: runs["observed"][s] for s in seeds})
             cells.append(f"{total(t)} ({100 * d['diff']:+.1f}, {100 * d['lo']:+.1f} to "

@@ -1720,8 +1720,9 @@ def test_by_hidden_splits_each_run_by_the_hidden_values_of_its_seeds(workdir, mo
         json.dump({"task": "peg", "variant": "full", "seed": 42, "eval": ok.tolist()}, f)
     frozen = ok & np.array([True, True, False, True, True, True])
     os.makedirs("res/touch-ablation")
-    with open(reproduce.ablation_path("peg", "full", 42, "frozen", "res"), "w") as f:
-        json.dump({"results": [{"success": bool(x)} for x in frozen]}, f)
+    for touch, got in (("frozen", frozen), ("swapped", ~ok)):
+        with open(reproduce.ablation_path("peg", "full", 42, touch, "res"), "w") as f:
+            json.dump({"results": [{"success": bool(x)} for x in got]}, f)
     res = reproduce.by_hidden("peg", "res", trials=6, bins=2)
     env = envs.make("peg")
     offsets = []
@@ -1730,12 +1731,53 @@ def test_by_hidden_splits_each_run_by_the_hidden_values_of_its_seeds(workdir, mo
         offsets.append(abs(env.hidden()["offset"]))
     small = np.array(offsets) <= np.median(offsets)
     assert asked == [("peg", "expert", 6), ("peg", "blind", 6)]
-    assert set(res) == {"offset", "tilt"} and res["offset"]["trials"] == [3, 3]
+    assert set(res) == {"offset", "tilt", "offset shown - true", "tilt shown - true"}
+    assert res["offset"]["trials"] == [3, 3]
     runs = res["offset"]["runs"]
     assert runs["full-s42"] == [ok[small].sum(), ok[~small].sum()]
     assert runs["full-s42 frozen"] == [frozen[small].sum(), frozen[~small].sum()]
+    true, shown = [], []  # the true grasps and the ones the swapped trials were shown
+    for i in range(6):
+        env.reset(seed=evaluation.EVAL_SEED_BASE + i)
+        true.append(env.hidden()["offset"])
+        env.reset(seed=evaluation.EVAL_SEED_BASE + evaluation.SWAP_SEED_SHIFT + i)
+        shown.append(env.hidden()["offset"])
+    wrong = np.abs(np.array(shown) - true)
+    near = wrong <= np.median(wrong)
+    mismatch = res["offset shown - true"]
+    assert mismatch["trials"] == [3, 3]
+    assert set(mismatch["runs"]) == {"full-s42", "full-s42 swapped"}
+    assert mismatch["runs"]["full-s42 swapped"] == [(~ok)[near].sum(), (~ok)[~near].sum()]
+    assert mismatch["runs"]["full-s42"] == [ok[near].sum(), ok[~near].sum()]
     assert runs["expert"] == [3, 3] and runs["blind"] == [int(small[0]), int(not small[0])]
     assert sum(res["tilt"]["runs"]["full-s42"]) == ok.sum()
+
+
+def test_touch_ablation_runs_only_rest_where_episodes_start_without_contact(workdir,
+                                                                             monkeypatch):
+    """On lift every episode starts with the gripper open above the box, so its first touch is
+    the resting gel: frozen and swapped would show the rest frames again, and are not run."""
+    import eval as evaluation
+    import reproduce
+
+    asked = []
+    def fake_main(argv):
+        touch, out = argv[argv.index("--touch") + 1], argv[argv.index("--out") + 1]
+        asked.append(touch)
+        with open(out, "w") as f:
+            json.dump({"results": [{"success": touch == "rest"}] * 3}, f)
+    monkeypatch.setattr(evaluation, "main", fake_main)
+    os.makedirs("res/runs")
+    open("ckpt.pt", "w").close()
+    for variant in ("rgb", "naive"):  # rgb has no touch to ablate
+        with open(reproduce.record_path("lift", variant, 42, root="res"), "w") as f:
+            json.dump({"task": "lift", "variant": variant, "seed": 42, "ckpt": "ckpt.pt",
+                       "eval": [False, True, False]}, f)
+    opts = reproduce.options(["touch-ablation", "--results", "res", "--trials", "3"])
+    res = reproduce.touch_ablation(opts)
+    assert asked == ["rest"] and list(res) == [("lift", "naive")]
+    (row,) = reproduce.touch_ablation_lines(res)[2:]
+    assert row.startswith("| lift | naive | 42 | 1 of 3 | = rest | = rest | 3 (+66.7, ")
 
 
 def test_agreement_is_rewritten_when_the_ladder_grows(workdir, monkeypatch):
