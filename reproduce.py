@@ -283,6 +283,7 @@ def by_hidden(task, root=RESULTS_DIR, trials=EVAL_TRIALS, bins=3):
             for policy in ("expert", "blind")}
     runs |= {f"{r['variant']}-s{r['seed']}": r["eval"][:trials] for r in load_records(root)
              if r["task"] == task and len(r["eval"]) >= trials}
+    twins = {}  # each ablation's model with the observed touch
     for r in load_records(root):  # the touch ablations of a run, where measured
         for touch in TOUCH_ABLATIONS:
             path = ablation_path(task, r["variant"], r["seed"], touch, root)
@@ -291,6 +292,7 @@ def by_hidden(task, root=RESULTS_DIR, trials=EVAL_TRIALS, bins=3):
                     ok = [t["success"] for t in json.load(f)["results"]]
                 if len(ok) >= trials:
                     runs[f"{r['variant']}-s{r['seed']} {touch}"] = ok[:trials]
+                    twins[f"{r['variant']}-s{r['seed']} {touch}"] = checkpoint_eval(r, trials)
     out, shown = {}, []
     swapped = {k: v for k, v in runs.items() if k.endswith(" swapped")}
     if swapped:  # the grasp each swapped trial was shown (eval.SWAP_SEED_SHIFT)
@@ -321,7 +323,7 @@ def by_hidden(task, root=RESULTS_DIR, trials=EVAL_TRIALS, bins=3):
             wrong = (x != y) if x.dtype.kind in "iub" else x - y
             rows = {}
             for k, ok in swapped.items():
-                rows |= {k.removesuffix(" swapped"): runs[k.removesuffix(" swapped")], k: ok}
+                rows |= {k.removesuffix(" swapped"): twins[k], k: ok}
             out[f"{name} shown - true"] = split(f"{name} shown - true", wrong, rows)
     return out
 
@@ -331,6 +333,17 @@ TOUCH_ABLATIONS = ("frozen", "swapped", "rest")  # eval.py --touch: what the mod
 
 def ablation_path(task, variant, seed, touch, root=RESULTS_DIR):
     return os.path.join(root, "touch-ablation", f"{task}-{variant}-s{seed}-{touch}.json")
+
+
+def checkpoint_eval(record, trials):
+    """The evaluation successes of the checkpoint now at record["ckpt"]: its folder's
+    eval.json, which the record copies, unless the run was retrained there since (a retrain on
+    another machine is another draw: float rounding differs), else the record's."""
+    own = os.path.join(os.path.dirname(record.get("ckpt", "")), "eval.json")
+    if "ckpt" not in record or not os.path.exists(own):
+        return record["eval"][:trials]
+    with open(own) as f:
+        return [t["success"] for t in json.load(f)["results"]][:trials]
 
 
 def touch_ablation(opts):
@@ -358,8 +371,13 @@ def touch_ablation(opts):
                      for i in range(opts.trials)]
             at_rest[r["task"]] = all(np.array_equal(f, envs.resting_tactile(*f.shape[:2]))
                                      for f in first)
+        observed = checkpoint_eval(r, opts.trials)
+        if observed != r["eval"][:opts.trials]:
+            print(f"{r['ckpt']} is not the model of its record ({sum(observed)} against "
+                  f"{sum(r['eval'][:opts.trials])} successes): its ablations are compared with "
+                  f"its own evaluation", flush=True)
         runs = out.setdefault((r["task"], r["variant"]), {})
-        runs.setdefault("observed", {})[r["seed"]] = np.array(r["eval"][:opts.trials])
+        runs.setdefault("observed", {})[r["seed"]] = np.array(observed)
         for touch in ("rest",) if at_rest[r["task"]] else TOUCH_ABLATIONS:
             path = ablation_path(r["task"], r["variant"], r["seed"], touch, opts.results)
             if not os.path.exists(path):

@@ -1778,6 +1778,10 @@ def test_touch_ablation_runs_only_rest_where_episodes_start_without_contact(work
     assert asked == ["rest"] and list(res) == [("lift", "naive")]
     (row,) = reproduce.touch_ablation_lines(res)[2:]
     assert row.startswith("| lift | naive | 42 | 1 of 3 | = rest | = rest | 3 (+66.7, ")
+    with open("eval.json", "w") as f:  # the checkpoint retrained since: its own evaluation
+        json.dump({"results": [{"success": True}] * 3}, f)
+    res = reproduce.touch_ablation(opts)
+    assert res["lift", "naive"]["observed"][42].tolist() == [True] * 3 and len(asked) == 1
 
 
 def test_agreement_is_rewritten_when_the_ladder_grows(workdir, monkeypatch):
