@@ -359,7 +359,7 @@ def touch_ablation(opts):
     import eval as evaluation
 
     tasks = opts.tasks.split(",") if opts.tasks else None
-    out, at_rest = {}, {}
+    chosen, at_rest = set(), {}
     for r in load_records(opts.results):
         if (r["variant"] == "rgb" or r["variant"] not in opts.variants.split(",")
                 or r["seed"] not in opts.seeds or (tasks and r["task"] not in tasks)
@@ -371,13 +371,9 @@ def touch_ablation(opts):
                      for i in range(opts.trials)]
             at_rest[r["task"]] = all(np.array_equal(f, envs.resting_tactile(*f.shape[:2]))
                                      for f in first)
-        observed = checkpoint_eval(r, opts.trials)
-        if observed != r["eval"][:opts.trials]:
-            print(f"{r['ckpt']} is not the model of its record ({sum(observed)} against "
-                  f"{sum(r['eval'][:opts.trials])} successes): its ablations are compared with "
-                  f"its own evaluation", flush=True)
-        runs = out.setdefault((r["task"], r["variant"]), {})
-        runs.setdefault("observed", {})[r["seed"]] = np.array(observed)
+        if checkpoint_eval(r, opts.trials) != r["eval"][:opts.trials]:
+            print(f"{r['ckpt']} is not the model of its record: its ablations are compared "
+                  f"with its own evaluation", flush=True)
         for touch in ("rest",) if at_rest[r["task"]] else TOUCH_ABLATIONS:
             path = ablation_path(r["task"], r["variant"], r["seed"], touch, opts.results)
             if not os.path.exists(path):
@@ -385,9 +381,29 @@ def touch_ablation(opts):
                 evaluation.main(["--task", r["task"], "--ckpt", r["ckpt"], "--trials",
                                  str(opts.trials), "--touch", touch, "--no-video",
                                  "--workers", str(opts.workers), "--out", path])
+        chosen.add((r["task"], r["variant"], r["seed"]))
+    return load_touch_ablations(opts.results, opts.trials,
+                                lambda r: (r["task"], r["variant"], r["seed"]) in chosen)
+
+
+def load_touch_ablations(root=RESULTS_DIR, trials=EVAL_TRIALS, keep=lambda record: True):
+    """The touch ablations measured under `root` for the records `keep` accepts, beside each
+    model's own evaluation: {(task, variant): {"observed" or ablation: {seed: (trials,)
+    bool}}}; an ablation not measured (frozen and swapped where episodes start at rest) is
+    absent."""
+    out = {}
+    for r in load_records(root):
+        found = {t: ablation_path(r["task"], r["variant"], r["seed"], t, root)
+                 for t in TOUCH_ABLATIONS}
+        found = {t: path for t, path in found.items() if os.path.exists(path)}
+        if not found or not keep(r):
+            continue
+        runs = out.setdefault((r["task"], r["variant"]), {})
+        runs.setdefault("observed", {})[r["seed"]] = np.array(checkpoint_eval(r, trials))
+        for touch, path in found.items():
             with open(path) as f:
                 runs.setdefault(touch, {})[r["seed"]] = np.array(
-                    [t["success"] for t in json.load(f)["results"]])
+                    [t["success"] for t in json.load(f)["results"]][:trials])
     return out
 
 
@@ -919,6 +935,13 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
         if name.startswith("agreement-"):
             with open(os.path.join(root, name)) as f:
                 lines += agreement_lines(json.load(f))
+    ablations = load_touch_ablations(root)
+    if ablations:
+        lines += ["", "Closed-loop touch ablations (`reproduce.py touch-ablation`): each touch "
+                  "run evaluated again on its evaluation seeds, shown as touch the episode's "
+                  "first frame (frozen), another episode's first frame (swapped) or the resting "
+                  "gel (rest) at every step; successes, and the paired difference from the "
+                  "observed touch with its 95 % interval.", ""] + touch_ablation_lines(ablations)
     if os.path.exists(os.path.join(root, "misalignment.json")):
         with open(os.path.join(root, "misalignment.json")) as f:
             lines += misalignment_lines(json.load(f))

@@ -1643,6 +1643,7 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
     stamp = os.path.getmtime(reproduce.ablation_path("peg", "full", 42, "rest", "res"))
     assert reproduce.main(["touch-ablation", *args]) == 0
     assert os.path.getmtime(reproduce.ablation_path("peg", "full", 42, "rest", "res")) == stamp
+    assert row in reproduce.report("res", "RESULTS.md").splitlines()  # the report has them too
 
     # The diagnostics on the small run's checkpoint: how trials end, the latent certificate.
     import bench
