@@ -337,8 +337,8 @@ def ablation_path(task, variant, seed, touch, root=RESULTS_DIR):
 
 def checkpoint_eval(record, trials):
     """The evaluation successes of the checkpoint now at record["ckpt"]: its folder's
-    eval.json, which the record copies, unless the run was retrained there since (a retrain on
-    another machine is another draw: float rounding differs), else the record's."""
+    eval.json, the record's own unless the run was retrained there since (a retrain on another
+    machine is another draw), or the record's where there is none."""
     own = os.path.join(os.path.dirname(record.get("ckpt", "")), "eval.json")
     if "ckpt" not in record or not os.path.exists(own):
         return record["eval"][:trials]
