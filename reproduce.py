@@ -81,6 +81,12 @@ def run(cmd, log):
                        env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
+def eval_successes(path) -> list:
+    """The per-trial successes of an `eval.py` JSON."""
+    with open(path) as f:
+        return [t["success"] for t in json.load(f)["results"]]
+
+
 def one_run(task, variant, seed, opts):
     """Train, evaluate and probe one run (each in a one-thread subprocess); write its record."""
     out = record_path(task, variant, seed, opts.results)
@@ -101,8 +107,7 @@ def one_run(task, variant, seed, opts):
         run([py, os.path.join(HERE, "eval.py"), "--task", task, "--ckpt", ckpt, "--trials",
              str(trials), "--no-video", "--out", path,
              *(["--validation"] if split == "validation" else [])], log)
-        with open(path) as f:
-            evals[split] = [r["success"] for r in json.load(f)["results"]]
+        evals[split] = eval_successes(path)
     rel_path = os.path.join(run_dir, "reliance.json")
     run([py, os.path.abspath(__file__), "reliance", "--ckpt", ckpt, "--pairs", str(opts.pairs),
          "--out", rel_path], log)
@@ -284,15 +289,14 @@ def by_hidden(task, root=RESULTS_DIR, trials=EVAL_TRIALS, bins=3):
     runs |= {f"{r['variant']}-s{r['seed']}": r["eval"][:trials] for r in load_records(root)
              if r["task"] == task and len(r["eval"]) >= trials}
     twins = {}  # each ablation's model with the observed touch
-    for r in load_records(root):  # the touch ablations of a run, where measured
-        for touch in TOUCH_ABLATIONS:
-            path = ablation_path(task, r["variant"], r["seed"], touch, root)
-            if r["task"] == task and os.path.exists(path):
-                with open(path) as f:
-                    ok = [t["success"] for t in json.load(f)["results"]]
-                if len(ok) >= trials:
-                    runs[f"{r['variant']}-s{r['seed']} {touch}"] = ok[:trials]
-                    twins[f"{r['variant']}-s{r['seed']} {touch}"] = checkpoint_eval(r, trials)
+    ablations = load_touch_ablations(root, trials, keep=lambda r: r["task"] == task)
+    for (_, variant), by_touch in ablations.items():
+        for seed in by_touch["observed"]:
+            for touch in TOUCH_ABLATIONS:
+                ok = by_touch.get(touch, {}).get(seed)
+                if ok is not None and len(ok) >= trials:
+                    runs[f"{variant}-s{seed} {touch}"] = ok.tolist()
+                    twins[f"{variant}-s{seed} {touch}"] = by_touch["observed"][seed].tolist()
     out, shown = {}, []
     swapped = {k: v for k, v in runs.items() if k.endswith(" swapped")}
     if swapped:  # the grasp each swapped trial was shown (eval.SWAP_SEED_SHIFT)
@@ -342,8 +346,7 @@ def checkpoint_eval(record, trials):
     own = os.path.join(os.path.dirname(record.get("ckpt", "")), "eval.json")
     if "ckpt" not in record or not os.path.exists(own):
         return record["eval"][:trials]
-    with open(own) as f:
-        return [t["success"] for t in json.load(f)["results"]][:trials]
+    return eval_successes(own)[:trials]
 
 
 def touch_ablation(opts):
@@ -401,9 +404,7 @@ def load_touch_ablations(root=RESULTS_DIR, trials=EVAL_TRIALS, keep=lambda recor
         runs = out.setdefault((r["task"], r["variant"]), {})
         runs.setdefault("observed", {})[r["seed"]] = np.array(checkpoint_eval(r, trials))
         for touch, path in found.items():
-            with open(path) as f:
-                runs.setdefault(touch, {})[r["seed"]] = np.array(
-                    [t["success"] for t in json.load(f)["results"]][:trials])
+            runs.setdefault(touch, {})[r["seed"]] = np.array(eval_successes(path)[:trials])
     return out
 
 
