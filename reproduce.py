@@ -339,6 +339,15 @@ def ablation_path(task, variant, seed, touch, root=RESULTS_DIR):
     return os.path.join(root, "touch-ablation", f"{task}-{variant}-s{seed}-{touch}.json")
 
 
+def ablation_list(text) -> list:
+    """--ablations: a comma-separated subset of TOUCH_ABLATIONS, kept in their order."""
+    asked = text.split(",")
+    if not asked or set(asked) - set(TOUCH_ABLATIONS):
+        raise argparse.ArgumentTypeError(f"expected some of {','.join(TOUCH_ABLATIONS)}, "
+                                         f"got {text!r}")
+    return [a for a in TOUCH_ABLATIONS if a in asked]
+
+
 def checkpoint_eval(record, trials):
     """The evaluation successes of the checkpoint now at record["ckpt"]: its folder's
     eval.json, the record's own unless the run was retrained there since (a retrain on another
@@ -356,7 +365,8 @@ def touch_ablation(opts):
     episode's first frame (swapped: a familiar grasp, not this one) or the resting gel (rest),
     as `eval.py --touch`. One JSON per run and ablation (skipped when written). Where every
     evaluation episode starts with nothing in contact, the first frame is the resting gel, so
-    frozen and swapped show what rest shows and only rest is run.
+    frozen and swapped show what rest shows and only rest is run. `opts.ablations` picks which
+    of the three run elsewhere.
     Returns {(task, variant): {"observed" or ablation: {training seed: (trials,) bool}}}."""
     import envs
     import eval as evaluation
@@ -377,7 +387,7 @@ def touch_ablation(opts):
         if checkpoint_eval(r, opts.trials) != r["eval"][:opts.trials]:
             print(f"{r['ckpt']} is not the model of its record: its ablations are compared "
                   f"with its own evaluation", flush=True)
-        for touch in ("rest",) if at_rest[r["task"]] else TOUCH_ABLATIONS:
+        for touch in ("rest",) if at_rest[r["task"]] else opts.ablations:
             path = ablation_path(r["task"], r["variant"], r["seed"], touch, opts.results)
             if not os.path.exists(path):
                 os.makedirs(os.path.dirname(path), exist_ok=True)
@@ -420,8 +430,8 @@ def touch_ablation_lines(res) -> list:
         total = lambda t: int(sum(runs[t][s].sum() for s in seeds))
         cells = []
         for t in TOUCH_ABLATIONS:
-            if t not in runs:
-                cells.append("= rest")  # the episodes start at rest: the same frames
+            if t not in runs:  # rest alone: the episodes start at rest, so the same frames
+                cells.append("= rest" if set(runs) == {"observed", "rest"} else "not run")
                 continue
             d = paired_bootstrap({s: runs[t][s] for s in seeds},
                                  {s: runs["observed"][s] for s in seeds})
@@ -991,6 +1001,9 @@ def options(argv=None):
     p.add_argument("--episodes", type=int, default=30, help="offline, attention: held-out demos")
     p.add_argument("--touch", choices=("observed", "rest", "future-truth", "future-held"),
                    default="observed", help="offline: the observed touch, or an intervention")
+    p.add_argument("--ablations", default=",".join(TOUCH_ABLATIONS),
+                   type=ablation_list,
+                   help="touch-ablation: which of " + ", ".join(TOUCH_ABLATIONS) + " to run")
     p.add_argument("--steps", type=int, help="train this many steps, not the preset's 6000: a "
                    "recipe under test, with its own runs/rep-*-steps<n> and results/steps-<n>/")
     opts = p.parse_args(argv)

@@ -1784,6 +1784,18 @@ def test_touch_ablation_runs_only_rest_where_episodes_start_without_contact(work
     res = reproduce.touch_ablation(opts)
     assert res["lift", "naive"]["observed"][42].tolist() == [True] * 3 and len(asked) == 1
 
+    # Where the first touch is a grasp, --ablations picks which run; the rest show as not run.
+    with open(reproduce.record_path("peg", "naive", 42, root="res"), "w") as f:
+        json.dump({"task": "peg", "variant": "naive", "seed": 42, "ckpt": "ckpt.pt",
+                   "eval": [True] * 3}, f)
+    opts = reproduce.options(["touch-ablation", "--results", "res", "--trials", "3",
+                              "--tasks", "peg", "--ablations", "swapped,frozen"])
+    assert opts.ablations == ["frozen", "swapped"]
+    row = reproduce.touch_ablation_lines(reproduce.touch_ablation(opts))[2]
+    assert asked[1:] == ["frozen", "swapped"] and row.endswith(" | not run |")
+    with pytest.raises(SystemExit):
+        reproduce.options(["touch-ablation", "--ablations", "held"])
+
 
 def test_agreement_is_rewritten_when_the_ladder_grows(workdir, monkeypatch):
     """A later call that finishes naive and videoclean (say `--variants naive,videoclean`)
