@@ -342,7 +342,7 @@ def ablation_path(task, variant, seed, touch, root=RESULTS_DIR):
 def ablation_list(text) -> list:
     """--ablations: a comma-separated subset of TOUCH_ABLATIONS, kept in their order."""
     asked = text.split(",")
-    if not asked or set(asked) - set(TOUCH_ABLATIONS):
+    if set(asked) - set(TOUCH_ABLATIONS):
         raise argparse.ArgumentTypeError(f"expected some of {','.join(TOUCH_ABLATIONS)}, "
                                          f"got {text!r}")
     return [a for a in TOUCH_ABLATIONS if a in asked]
