@@ -405,11 +405,11 @@ def load_touch_ablations(root=RESULTS_DIR, trials=EVAL_TRIALS, keep=lambda recor
     bool}}}; an ablation not measured (frozen and swapped where episodes start at rest) is
     absent."""
     out = {}
-    for r in load_records(root):
+    for r in filter(keep, load_records(root)):
         found = {t: ablation_path(r["task"], r["variant"], r["seed"], t, root)
                  for t in TOUCH_ABLATIONS}
         found = {t: path for t, path in found.items() if os.path.exists(path)}
-        if not found or not keep(r):
+        if not found:
             continue
         runs = out.setdefault((r["task"], r["variant"]), {})
         runs.setdefault("observed", {})[r["seed"]] = np.array(checkpoint_eval(r, trials))
