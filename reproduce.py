@@ -757,10 +757,11 @@ def misalignment(tasks, pairs=5000, seed=42, episodes=200, out_dir=RESULTS_DIR):
 
     rng = np.random.default_rng(seed)
     rows = []
-    for task in tasks:
+    for k, task in enumerate(tasks):
         eps = train.demos(task, episodes, seed, (32, 64))
         cand = [(e, t) for e in eps for t in range(len(e["rgb"]) - 1)]
-        for i in rng.permutation(len(cand))[: pairs // len(tasks)]:
+        share = pairs // len(tasks) + (k < pairs % len(tasks))  # all `pairs`, evenly
+        for i in rng.permutation(len(cand))[:share]:
             e, t = cand[i]
             pixel = np.abs(e["rgb"][t + 1].astype(float) - e["rgb"][t]).mean() / 255
             f = phi(unit(e["tactile"][t]), unit(e["tactile"][t + 1])).norm().item()

@@ -1165,6 +1165,32 @@ def test_init_from_loads_the_backbone_only(workdir):
     torch.testing.assert_close(trained["blocks.2.ffn.0.weight"], sd["blocks.2.ffn.0.weight"])
 
 
+
+def test_init_from_a_run_starts_from_its_backbone_and_its_vae_only(workdir):
+    import train
+
+    train.main(TRAIN_SMALL + ["--steps", "2", "--variant", "rgb", "--name", "video"])
+    source = _params("runs/video/ckpt.pt")
+    train.main(TRAIN_SMALL + ["--steps", "1", "--lr", "1e-12", "--variant", "naive",
+                              "--name", "touch", "--init-from", "runs/video/ckpt.pt"])
+    train.main(TRAIN_SMALL + ["--steps", "1", "--lr", "1e-12", "--variant", "naive",
+                              "--name", "scratch"])
+    fresh, tuned = _params("runs/scratch/ckpt.pt"), _params("runs/touch/ckpt.pt")
+    for key in ("blocks.1.self_attn.q.weight", "patch_embedding.weight", "head.head.weight"):
+        torch.testing.assert_close(tuned[key], source[key])
+    # The action and touch modules are not the backbone's: they keep this run's own init.
+    torch.testing.assert_close(tuned["tactile_embedding.weight"], fresh["tactile_embedding.weight"])
+    assert not torch.allclose(tuned["action_head.0.weight"], source["action_head.0.weight"])
+    torch.testing.assert_close(tuned["action_head.0.weight"], fresh["action_head.0.weight"])
+
+    ckpt = torch.load("runs/video/ckpt.pt", weights_only=False)
+    key = next(k for k in ckpt["model"] if k.startswith("vae."))
+    ckpt["model"][key] = ckpt["model"][key] + 1
+    torch.save(ckpt, "other-vae.pt")
+    with pytest.raises(ValueError, match="--init-from other-vae.pt: its VAE is not this run's"):
+        train.main(TRAIN_SMALL + ["--steps", "1", "--variant", "naive", "--name", "refused",
+                                  "--init-from", "other-vae.pt"])
+
 def test_policy_window_ends_now_and_keeps_the_past():
     from eval import WAMPolicy
 

@@ -15,6 +15,7 @@ import hashlib
 import json
 import math
 import os
+import pickle
 import time
 
 import numpy as np
@@ -287,6 +288,21 @@ def load_training_state(model, opt, ema: dict, ckpt: dict, fsdp: bool):
         v.copy_(distribute_tensor(ckpt["ema"][k], v.device_mesh, v.placements))
 
 
+def init_weights(path: str, model: TactileWAM) -> dict:
+    """The state dict --init-from names. A run's checkpoint gives its raw weights, and only if
+    it shares this run's frozen VAE: its backbone learned that VAE's latents."""
+    try:
+        return read_state_dict(path)
+    except pickle.UnpicklingError:  # more than tensors: a run's checkpoint, or no state dict
+        ckpt = load_checkpoint(path)
+    own = model.vae.state_dict()
+    theirs = {k.removeprefix("vae."): v for k, v in ckpt["model"].items() if k.startswith("vae.")}
+    if theirs.keys() != own.keys() or not all(torch.equal(v, own[k]) for k, v in theirs.items()):
+        raise ValueError(f"--init-from {path}: its VAE is not this run's (train it with the same "
+                         f"--tasks, --episodes, --seed and VAE settings)")
+    return ckpt["model"]
+
+
 def plot_losses(history: list, path: str):
     """loss.png: every loss term against the step on a log scale (plots.loss_curves)."""
     import plots
@@ -311,7 +327,8 @@ def parse_args(argv=None):
     p.add_argument("--vae", metavar="PATH", help="a VAE stand-in state dict to freeze, instead "
                    "of pretraining one")
     p.add_argument("--init-from", metavar="PATH", help="a Wan2.2-TI2V-5B WanModel state dict "
-                   "(.pt, .safetensors or a folder of shards) to load into the backbone")
+                   "(.pt, .safetensors or a folder of shards), or a run's ckpt.pt, whose "
+                   "backbone starts this run (a visually pretrained start, as in the paper)")
     p.add_argument("--seed", type=int, default=SEED)
     p.add_argument("--name", help="run name (default: <tasks>-<variant>-<preset>)")
     p.add_argument("--resume", action="store_true", help="continue runs/<name>/ckpt.pt")
@@ -454,7 +471,7 @@ def main(argv=None):
     if rank > 0:  # the other ranks load what rank 0 cached
         pretrain_vae(model, episodes, args.vae_steps, vae_path, args.seed)
     if args.init_from:
-        missing, unexpected = load_wan_backbone(model, read_state_dict(args.init_from))
+        missing, unexpected = load_wan_backbone(model, init_weights(args.init_from, model))
         log0(f"loaded the backbone from {args.init_from}: {len(missing)} missing keys "
              f"{missing[:5]}, {len(unexpected)} unexpected keys {unexpected[:5]}")
 
