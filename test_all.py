@@ -1165,7 +1165,6 @@ def test_init_from_loads_the_backbone_only(workdir):
     torch.testing.assert_close(trained["blocks.2.ffn.0.weight"], sd["blocks.2.ffn.0.weight"])
 
 
-
 def test_init_from_a_run_starts_from_its_backbone_and_its_vae_only(workdir):
     import train
 
@@ -1190,6 +1189,7 @@ def test_init_from_a_run_starts_from_its_backbone_and_its_vae_only(workdir):
     with pytest.raises(ValueError, match="--init-from other-vae.pt: its VAE is not this run's"):
         train.main(TRAIN_SMALL + ["--steps", "1", "--variant", "naive", "--name", "refused",
                                   "--init-from", "other-vae.pt"])
+
 
 def test_policy_window_ends_now_and_keeps_the_past():
     from eval import WAMPolicy
