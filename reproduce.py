@@ -17,6 +17,7 @@ import argparse
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -24,8 +25,6 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
-
-from tactile_wam import CHANGE_EVENT
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS_DIR = "results"
@@ -135,11 +134,11 @@ def one_run(task, variant, seed, opts):
 
 
 def sweep(opts):
-    import envs
+    from tasks import TASKS
 
     tasks = opts.tasks.split(",") if opts.tasks else (
-        [n for n, t in envs.TASKS.items() if t.needs_touch] +
-        [n for n, t in envs.TASKS.items() if not t.needs_touch])
+        [n for n, t in TASKS.items() if t.needs_touch] +
+        [n for n, t in TASKS.items() if not t.needs_touch])
     runs = plan(tasks, opts.variants.split(","), opts.seeds)
     todo = [r for r in runs if not os.path.exists(record_path(*r, root=opts.results))]
     print(f"{len(runs) - len(todo)} of {len(runs)} runs already done; {opts.workers} workers",
@@ -204,10 +203,10 @@ def held_out_episodes(task, n, size, offset):
     """Tactile-blind expert rollouts (actions independent of the hidden answer) on validation
     seeds VALIDATION_SEED_BASE + offset + i, which no evaluation uses: [[obs, ...], ...]."""
     import bench
-    import envs
     from eval import VALIDATION_SEED_BASE
+    from tasks import make
 
-    env = envs.make(task, rgb_size=size, tactile_size=size)
+    env = make(task, rgb_size=size, tactile_size=size)
     episodes = [[obs for obs, _ in bench.rollout(env, VALIDATION_SEED_BASE + offset + i, True)[2]]
                 for i in range(n)]
     env.close()
@@ -221,15 +220,16 @@ def reliance(ckpt_path, pairs, seed=0):
     validation seeds). Mean L2 over the chunk's used action dimensions; touch is 0 for rgb."""
     import envs
     from eval import WAMPolicy
-    from tactile_wam import load_checkpoint, model_from_checkpoint
+    from tasks import TASKS
+    from train import load_checkpoint, model_from_checkpoint
 
     torch.set_num_threads(1)
     ckpt = load_checkpoint(ckpt_path)
     model = model_from_checkpoint(ckpt, "raw")
     task = ckpt["tasks"][0]
     episodes = held_out_episodes(task, 2 * pairs, model.cfg.image_size, 10_000)
-    dims = [d for d in envs.TASKS[task].action_dims if d < envs.ACTION_DIM]
-    policy = WAMPolicy(model, envs.TASKS[task].instruction)
+    dims = [d for d in TASKS[task].action_dims if d < envs.ACTION_DIM]
+    policy = WAMPolicy(model, TASKS[task].instruction)
 
     def chunk(frames, noise_seed):
         policy.reset(noise_seed)
@@ -257,7 +257,7 @@ def endings(ckpt_path, trials):
     """How a run's validation trials end (`eval.ending`: the hidden answer, peak force, last
     grip, where the TCP and the held object are), per trial."""
     from eval import VALIDATION_SEED_BASE, run_trials
-    from tactile_wam import load_checkpoint, model_from_checkpoint
+    from train import load_checkpoint, model_from_checkpoint
 
     torch.set_num_threads(1)
     ckpt = load_checkpoint(ckpt_path)
@@ -277,10 +277,10 @@ def by_hidden(task, root=RESULTS_DIR, trials=EVAL_TRIALS, bins=3):
     are also split, beside their observed twins, by how far the shown grasp's value is from
     the true one ("<variable> shown - true").
     {variable: {"bins": labels, "trials": per bin, "runs": {"<variant>-s<seed>": per bin}}}."""
-    import envs
     from eval import EVAL_SEED_BASE, SWAP_SEED_SHIFT, run_trials
+    from tasks import make
 
-    env, hidden = envs.make(task), []
+    env, hidden = make(task), []
     for i in range(trials):
         env.reset(seed=EVAL_SEED_BASE + i)
         hidden.append(env.hidden())
@@ -348,16 +348,6 @@ def ablation_list(text) -> list:
     return [a for a in TOUCH_ABLATIONS if a in asked]
 
 
-def checkpoint_eval(record, trials):
-    """The evaluation successes of the checkpoint now at record["ckpt"]: its folder's
-    eval.json, the record's own unless the run was retrained there since (a retrain on another
-    machine is another draw), or the record's where there is none."""
-    own = os.path.join(os.path.dirname(record.get("ckpt", "")), "eval.json")
-    if "ckpt" not in record or not os.path.exists(own):
-        return record["eval"][:trials]
-    return eval_successes(own)[:trials]
-
-
 def touch_ablation(opts):
     """Does a touch run use touch in closed loop, and which touch? Each recorded touch run whose
     checkpoint is on disk is evaluated again on its evaluation seeds, shown as touch the
@@ -366,10 +356,14 @@ def touch_ablation(opts):
     as `eval.py --touch`. One JSON per run and ablation (skipped when written). Where every
     evaluation episode starts with nothing in contact, the first frame is the resting gel, so
     frozen and swapped show what rest shows and only rest is run. `opts.ablations` picks which
-    of the three run elsewhere.
+    of the three run elsewhere. A checkpoint retrained since its record (its folder's
+    eval.json differs from the record's) is another draw: that evaluation is copied beside
+    the new ablations as `<run>-observed.json`, and they name it, so that the report pairs
+    them with it from the tracked results alone.
     Returns {(task, variant): {"observed" or ablation: {training seed: (trials,) bool}}}."""
     import envs
     import eval as evaluation
+    from tasks import make
 
     tasks = opts.tasks.split(",") if opts.tasks else None
     chosen, at_rest = set(), {}
@@ -379,14 +373,16 @@ def touch_ablation(opts):
                 or not os.path.exists(r["ckpt"])):
             continue
         if r["task"] not in at_rest:
-            env = envs.make(r["task"])
+            env = make(r["task"])
             first = [env.reset(seed=evaluation.EVAL_SEED_BASE + i)[0]["tactile"]
                      for i in range(opts.trials)]
             at_rest[r["task"]] = all(np.array_equal(f, envs.resting_tactile(*f.shape[:2]))
                                      for f in first)
-        if checkpoint_eval(r, opts.trials) != r["eval"][:opts.trials]:
-            print(f"{r['ckpt']} is not the model of its record: its ablations are compared "
-                  f"with its own evaluation", flush=True)
+        own = os.path.join(os.path.dirname(r["ckpt"]), "eval.json")
+        retrained = (os.path.exists(own)
+                     and eval_successes(own)[:opts.trials] != r["eval"][:opts.trials])
+        observed = ablation_path(r["task"], r["variant"], r["seed"], "observed", opts.results)
+        tag = {"observed": os.path.relpath(observed, opts.results)}
         for touch in ("rest",) if at_rest[r["task"]] else opts.ablations:
             path = ablation_path(r["task"], r["variant"], r["seed"], touch, opts.results)
             if not os.path.exists(path):
@@ -394,16 +390,23 @@ def touch_ablation(opts):
                 evaluation.main(["--task", r["task"], "--ckpt", r["ckpt"], "--trials",
                                  str(opts.trials), "--touch", touch, "--no-video",
                                  "--workers", str(opts.workers), "--out", path])
+                if retrained:
+                    shutil.copyfile(own, observed)
+                    with open(path) as f:
+                        res = json.load(f) | tag
+                    with open(path, "w") as f:
+                        json.dump(res, f, indent=1)
         chosen.add((r["task"], r["variant"], r["seed"]))
     return load_touch_ablations(opts.results, opts.trials,
                                 lambda r: (r["task"], r["variant"], r["seed"]) in chosen)
 
 
 def load_touch_ablations(root=RESULTS_DIR, trials=EVAL_TRIALS, keep=lambda record: True):
-    """The touch ablations measured under `root` for the records `keep` accepts, beside each
-    model's own evaluation: {(task, variant): {"observed" or ablation: {seed: (trials,)
-    bool}}}; an ablation not measured (frozen and swapped where episodes start at rest) is
-    absent."""
+    """The touch ablations measured under `root` for the records `keep` accepts, beside the
+    evaluation of the model they ran on: the record's, or the file under `root` that they name
+    (a retrained checkpoint's, `touch_ablation`), which must be there: {(task, variant):
+    {"observed" or ablation: {seed: (trials,) bool}}}; an ablation not measured (frozen and
+    swapped where episodes start at rest) is absent. Reads nothing outside `root`."""
     out = {}
     for r in filter(keep, load_records(root)):
         found = {t: ablation_path(r["task"], r["variant"], r["seed"], t, root)
@@ -411,10 +414,22 @@ def load_touch_ablations(root=RESULTS_DIR, trials=EVAL_TRIALS, keep=lambda recor
         found = {t: path for t, path in found.items() if os.path.exists(path)}
         if not found:
             continue
-        runs = out.setdefault((r["task"], r["variant"]), {})
-        runs.setdefault("observed", {})[r["seed"]] = np.array(checkpoint_eval(r, trials))
+        runs, named = out.setdefault((r["task"], r["variant"]), {}), set()
         for touch, path in found.items():
+            with open(path) as f:
+                named.add(json.load(f).get("observed"))
             runs.setdefault(touch, {})[r["seed"]] = np.array(eval_successes(path)[:trials])
+        if len(named) > 1:
+            raise ValueError(f"{', '.join(found.values())} ran on different models: {named}")
+        (name,) = named
+        if name is None:
+            ok = r["eval"][:trials]
+        elif os.path.exists(os.path.join(root, name)):
+            ok = eval_successes(os.path.join(root, name))[:trials]
+        else:
+            raise FileNotFoundError(f"{os.path.join(root, name)}: the evaluation of the model "
+                                    f"that {', '.join(found.values())} ran on is missing")
+        runs.setdefault("observed", {})[r["seed"]] = np.array(ok)
     return out
 
 
@@ -444,7 +459,7 @@ def touch_ablation_lines(res) -> list:
 
 
 ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "grip")
-GRIP_EVENT = CHANGE_EVENT  # normalised grip change that counts as closing or opening (range 2)
+GRIP_EVENT = 0.5  # a quarter of the grip's normalised range (2): a closing or an opening
 
 
 def grip_events(made, change, ok):
@@ -466,7 +481,7 @@ def held_out_windows(ckpt_path, episodes):
     """(model with raw weights, its task, train.Windows of `episodes` expert demos collected
     with OFFLINE_SEED, normalised as the run's training data) for the offline diagnostics."""
     import train
-    from tactile_wam import load_checkpoint, model_from_checkpoint
+    from train import load_checkpoint, model_from_checkpoint
 
     torch.set_num_threads(1)
     ckpt = load_checkpoint(ckpt_path)
@@ -691,12 +706,12 @@ def agreement(task, seed, windows=60, runs_dir="runs", suffix="",
     ground truth, on the same held-out windows with the same noise. Returns per variant and
     reference {metric: (F,) mean by horizon} and, with naive among them, the relative MSE
     change of videoclean and full against naive with its bootstrap interval over windows."""
-    import envs
     from eval import WAMPolicy, plan_together
-    from tactile_wam import load_checkpoint, model_from_checkpoint
+    from tasks import TASKS
+    from train import load_checkpoint, model_from_checkpoint
 
     torch.set_num_threads(1)
-    instruction = envs.TASKS[task].instruction
+    instruction = TASKS[task].instruction
     models = {v: model_from_checkpoint(load_checkpoint(
         os.path.join(runs_dir, run_name(task, v, seed, suffix), "ckpt.pt")), "raw")
         for v in variants}
@@ -848,9 +863,9 @@ def load_records(root=RESULTS_DIR):
 
 def report(root=RESULTS_DIR, out="RESULTS.md"):
     """RESULTS.md and PNG figures from the finished records; returns the markdown."""
-    import envs
     import plots
-    from eval import wilson
+    from plots import wilson
+    from tasks import TASKS
 
     records = load_records(root)
     if not records:
@@ -865,7 +880,7 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
     # that ran); the control task answers another question (does touch cost where the camera
     # suffices), so it keeps its own rows. A variant outside the ladder (force_only,
     # bias_only) gets a suite cell only where it ran on all.
-    touch_tasks = [t for t in tasks if envs.TASKS[t].needs_touch]
+    touch_tasks = [t for t in tasks if TASKS[t].needs_touch]
     shown = {t: t if t in touch_tasks else f"{t} (control)" for t in tasks}
     ladder = [v for v in TIERS[0] if v in variants]
     complete = [t for t in touch_tasks if all((t, v) in by for v in ladder)]
@@ -957,10 +972,15 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
     if os.path.exists(os.path.join(root, "misalignment.json")):
         with open(os.path.join(root, "misalignment.json")) as f:
             lines += misalignment_lines(json.load(f))
-    val = [(r["task"], r["variant"], r["seed"], sum(r["validation"]), len(r["validation"]))
-           for r in records]
-    lines += ["", "Validation seeds (for choices only): " + ", ".join(
-        f"{t} {v} s{s} {k}/{n}" for t, v, s, k, n in val), ""]
+    lines += ["", "Runs: successes on the evaluation seeds and on the validation seeds (for "
+              "choices only), and the commit of the code that made the record ('+dirty': with "
+              "uncommitted changes; '-': a record from before records named one).", "",
+              "| task | variant | seed | evaluation | validation | commit |",
+              "|---|---|---|---|---|---|"]
+    lines += [f"| {shown[r['task']]} | {r['variant']} | {r['seed']} | "
+              f"{sum(r['eval'])}/{len(r['eval'])} | "
+              f"{sum(r['validation'])}/{len(r['validation'])} | {r.get('commit', '-')} |"
+              for r in records] + [""]
     fig = os.path.join(root, "success.png")
     plots.results_bars(rows, fig, "success on evaluation seeds (95 % Wilson)")
     rel = os.path.relpath(fig, os.path.dirname(out) or ".")
@@ -1078,9 +1098,9 @@ def main(argv=None):
             with open(opts.out, "w") as f:
                 f.write(text + "\n")
     elif opts.command == "misalignment":
-        import envs
+        from tasks import TASKS
 
-        tasks = opts.tasks.split(",") if opts.tasks else list(envs.TASKS)
+        tasks = opts.tasks.split(",") if opts.tasks else list(TASKS)
         res = misalignment(tasks, opts.frame_pairs)
         os.makedirs(opts.results, exist_ok=True)
         with open(os.path.join(opts.results, "misalignment.json"), "w") as f:
