@@ -2,10 +2,13 @@
 
 Blocks: 0 is the clean condition (latent frame 0 and the current state); blocks 1..C are the
 future. As in DreamZero's teacher forcing, the sequence holds clean copies of video and touch
-for blocks 0..C-1 (the observed past; at inference the KV cache) and noisy copies for blocks
-1..C, grouped by modality and ordered by block inside each group (App. B):
+for blocks 0..C-1 (the observed past) and noisy copies for blocks 1..C. Inside each part the
+tokens are grouped by modality and ordered by block (paper App. B). The clean part comes first,
 
-    [clean + noisy video] [clean tactile history] [noisy future tactile] [action] [state]
+    [clean video] [clean touch] | [noisy video] [noisy touch] [action] [state]
+
+so that at inference the observed past is a prefix whose keys and values are cached. Attention
+with a mask and per-token RoPE positions does not see the order, so this is the paper's layout.
 
 Who may read whom, for a query of block i (every token also reads itself):
 
@@ -16,13 +19,7 @@ Who may read whom, for a query of block i (every token also reads itself):
     action          as noisy touch
     state           itself (it is conditioning, as in DreamZero)
 
-Without VideoClean, video queries also read the touch keys the block-causal rule admits.
-VideoClean (Eq. 10) has two readings, `Config.videoclean_rule`:
-    literal  no video query reads a tactile key; noisy video still reads its block's action
-             (the paper's rule, the default). Action tokens read touch, so from the second
-             layer on touch can reach video through them.
-    closed   video queries read no action keys either, which makes the visual stream exactly
-             independent of touch at any depth (tested).
+Without VideoClean, video queries also read the touch keys that the block-causal rule admits.
 """
 
 from dataclasses import dataclass, field
@@ -30,7 +27,7 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 
-# Token groups. G(q) = V for both video groups and G(k) = T for both tactile groups (Eq. 10).
+# Token groups. G(q) = V for video and G(k) = T for both tactile groups (eq:videoclean).
 VIDEO, TACTILE_HISTORY, FUTURE_TACTILE, ACTION, STATE = range(5)
 GROUP_NAMES = ("video", "tactile_history", "future_tactile", "action", "state")
 
@@ -42,154 +39,107 @@ class TokenLayout:
     group: torch.Tensor  # (N,) long, one of the group ids above
     block: torch.Tensor  # (N,) long, causal block 0..C
     clean: torch.Tensor  # (N,) bool, a clean (context) copy rather than a noisy target
-    frame: torch.Tensor  # (N,) long, latent frame for video/touch, chunk index for action, else -1
-    spans: dict = field(init=False, repr=False, compare=False)  # (group, clean) -> slice
+    frame: torch.Tensor  # (N,) long: latent frame (video, touch), action step (action), else -1
+    patch: torch.Tensor  # (N,) long, the token's patch inside its latent frame (else 0)
+    runs: list = field(init=False, repr=False, compare=False)  # [(group, clean, slice)]
 
     def __post_init__(self):
-        # Each (group, clean) run is contiguous in the layouts the model builds, so it reads its
-        # tokens as a slice: a view, with no index tensors or data-dependent shapes per step.
-        self.spans = {}
-        for g in self.group.unique().tolist():
-            for c in (False, True):
-                idx = self.where(g, c).nonzero()[:, 0].tolist()
-                if idx:
-                    whole = idx == list(range(idx[0], idx[-1] + 1))
-                    self.spans[g, c] = slice(idx[0], idx[-1] + 1) if whole else None
+        # Each (group, clean) run is contiguous, so the model reads its tokens as a slice.
+        self.runs, start = [], 0
+        key = torch.stack([self.group, self.clean.long()], 1).tolist()
+        for i in range(1, len(key) + 1):
+            if i == len(key) or key[i] != key[start]:
+                self.runs.append((key[start][0], bool(key[start][1]), slice(start, i)))
+                start = i
 
     def __len__(self):
         return self.group.numel()
 
     def span(self, group: int, clean: bool) -> slice:
-        """The tokens of `group`'s clean or noisy copies as a slice (empty if there are none)."""
-        hit = self.spans.get((group, clean), slice(0, 0))
-        if hit is None:
-            raise ValueError(f"the {GROUP_NAMES[group]} tokens ({clean=}) are not contiguous")
-        return hit
+        """The tokens of `group`'s clean or noisy copies (an empty slice if there are none)."""
+        return next((s for g, c, s in self.runs if (g, c) == (group, clean)), slice(0, 0))
 
-    def select(self, keep: torch.Tensor) -> "TokenLayout":
-        return TokenLayout(self.group[keep], self.block[keep], self.clean[keep], self.frame[keep])
+    def select(self, keep) -> "TokenLayout":
+        return TokenLayout(self.group[keep], self.block[keep], self.clean[keep],
+                           self.frame[keep], self.patch[keep])
 
     def levels(self, block_level: torch.Tensor) -> torch.Tensor:
         """Per-token noise levels (B, N) from per-block levels (B, C): 0 on clean copies.
 
-        Noisy video and touch, actions and the state take their block's level; DreamZero gives a
-        state token its block's action timestep (its `timestep_action[:, ::stride]`).
+        Noisy video and touch, actions and the state take their block's level; DreamZero gives
+        a state token its block's action timestep.
         """
-        per_block = block_level.gather(1, (self.block.to(block_level.device) - 1).clamp(min=0)
-                                       .expand(block_level.shape[0], -1))
-        return torch.where(self.clean.to(block_level.device), 0.0, per_block)
-
-    def where(self, group: int, clean: bool | None = None) -> torch.Tensor:
-        hit = self.group == group
-        return hit if clean is None else hit & (self.clean == clean)
+        dev = block_level.device
+        index = (self.block.to(dev) - 1).clamp(min=0).expand(block_level.shape[0], -1)
+        return torch.where(self.clean.to(dev), 0.0, block_level.gather(1, index))
 
 
-def block_of_frame(frame: torch.Tensor, latents_per_block: int) -> torch.Tensor:
-    """Latent frame 0 is block 0; frames 1 + (c - 1) L .. c L are block c."""
-    return torch.where(frame == 0, 0, (frame - 1) // latents_per_block + 1)
-
-
-def token_layout(blocks: int, latents_per_block: int, video_tokens_per_frame: int,
-                 tactile_tokens_per_frame: int, actions_per_block: int,
-                 tactile: bool = True) -> TokenLayout:
-    """The training sequence: clean copies of blocks 0..C-1, noisy copies of blocks 1..C."""
-    rows = []  # (group, clean, frame, tokens per frame, frames)
-
-    def frames(lo, hi):
-        return torch.arange(lo, hi)
-
-    last_clean = (blocks - 1) * latents_per_block  # newest latent frame of clean block C-1
-    noisy = frames(1, blocks * latents_per_block + 1)
-    rows.append((VIDEO, True, frames(0, last_clean + 1), video_tokens_per_frame))
-    rows.append((VIDEO, False, noisy, video_tokens_per_frame))
+def token_layout(blocks: int, latents_per_block: int, video_tokens: int, tactile_tokens: int,
+                 actions_per_block: int, tactile: bool = True, now: int | None = None):
+    """The training sequence (clean blocks 0..C-1, noisy blocks 1..C), or with `now` = i the
+    sampling sequence of block i (clean blocks 0..i-1, noisy block i). *_tokens: per frame."""
+    lo, hi = (1, blocks) if now is None else (now, now)
+    clean_frames = torch.arange(0, (hi - 1) * latents_per_block + 1)
+    noisy_frames = torch.arange((lo - 1) * latents_per_block + 1, hi * latents_per_block + 1)
+    rows = [(VIDEO, True, clean_frames, video_tokens)]  # (group, clean, frames, per frame)
     if tactile:
-        rows.append((TACTILE_HISTORY, True, frames(0, last_clean + 1), tactile_tokens_per_frame))
-        rows.append((FUTURE_TACTILE, False, noisy, tactile_tokens_per_frame))
-    group, block, clean, frame = [], [], [], []
-    for g, is_clean, f, per in rows:
-        f = f.repeat_interleave(per)
-        group.append(torch.full_like(f, g))
-        block.append(block_of_frame(f, latents_per_block))
-        clean.append(torch.full(f.shape, is_clean))
-        frame.append(f)
-    chunk = torch.arange(blocks * actions_per_block)
-    group += [torch.full_like(chunk, ACTION), torch.full((blocks,), STATE)]
-    block += [chunk // actions_per_block + 1, torch.arange(1, blocks + 1)]
-    clean += [torch.zeros(chunk.shape, dtype=torch.bool), torch.zeros(blocks, dtype=torch.bool)]
-    frame += [chunk, torch.full((blocks,), -1)]
-    return TokenLayout(torch.cat(group), torch.cat(block), torch.cat(clean), torch.cat(frame))
+        rows.append((TACTILE_HISTORY, True, clean_frames, tactile_tokens))
+    rows.append((VIDEO, False, noisy_frames, video_tokens))
+    if tactile:
+        rows.append((FUTURE_TACTILE, False, noisy_frames, tactile_tokens))
+    steps = torch.arange((lo - 1) * actions_per_block, hi * actions_per_block)
+    states = torch.arange(lo, hi + 1)
+    cols = []  # (group, block, clean, frame, patch) per row
+    for g, is_clean, frames, per in rows:
+        f = frames.repeat_interleave(per)
+        block = torch.where(f == 0, 0, (f - 1) // latents_per_block + 1)
+        cols.append((torch.full_like(f, g), block, torch.full(f.shape, is_clean), f,
+                     torch.arange(per).repeat(len(frames))))
+    noisy = torch.zeros(steps.shape, dtype=torch.bool)
+    cols.append((torch.full_like(steps, ACTION), steps // actions_per_block + 1, noisy, steps,
+                 torch.zeros_like(steps)))
+    cols.append((torch.full_like(states, STATE), states, noisy[:len(states)],
+                 torch.full_like(states, -1), torch.zeros_like(states)))
+    return TokenLayout(*(torch.cat(c) for c in zip(*cols)))
 
 
-VIDEOCLEAN_RULES = ("literal", "closed")
-BIAS_KEYS = ("future", "future+anchor")
-
-
-def build_mask(layout: TokenLayout, videoclean: bool, rule: str = "literal",
-               actions_read_future_touch: bool = True) -> torch.Tensor:
-    """Boolean allowed-matrix (N_query, N_key): True where query q may read key k.
-
-    actions_read_future_touch=False (tried, not the paper) keeps action queries off the
-    noisy touch of their own block, so that an action is decided from the observed past and
-    not read off the future touch that is denoised with it."""
-    if rule not in VIDEOCLEAN_RULES:
-        raise ValueError(f"videoclean rule must be one of {VIDEOCLEAN_RULES}, got {rule=}")
+def build_mask(layout: TokenLayout, videoclean: bool) -> torch.Tensor:
+    """M^causal, and with `videoclean` also eq:videoclean: the boolean allowed-matrix
+    (N_query, N_key), True where query q may read key k (the table in the module docstring)."""
     g, b, c = layout.group, layout.block, layout.clean
     gq, gk, bq, bk, cq, ck = g[:, None], g[None, :], b[:, None], b[None, :], c[:, None], c[None, :]
     video_q, video_k = gq == VIDEO, gk == VIDEO
     touch_q = (gq == TACTILE_HISTORY) | (gq == FUTURE_TACTILE)
     touch_k = (gk == TACTILE_HISTORY) | (gk == FUTURE_TACTILE)
-    action_k, state_k = gk == ACTION, gk == STATE
 
     clean_upto = ck & (bk <= bq)  # clean keys of blocks <= i
     past = ck & (bk < bq)  # clean keys of blocks < i
     own = ~ck & (bk == bq)  # noisy video and touch, action and state of block i
-    # Video reads touch only without VideoClean (Eq. 10); the closed rule also keeps it off
-    # the action keys, which carry touch from the second layer on.
-    vt = not videoclean
-    video_sees = video_k | (touch_k & vt)
-    video_reads_action = vt or rule == "literal"
+    video_sees = video_k | (touch_k & (not videoclean))  # eq:videoclean: V queries, T keys
 
     clean_video = video_q & cq & clean_upto & video_sees
     clean_touch = touch_q & cq & clean_upto & (video_k | touch_k)
-    own_video = video_sees | state_k | (action_k & video_reads_action)
-    noisy_video = video_q & ~cq & ((past & video_sees) | (own & own_video))
+    noisy_video = video_q & ~cq & ((past & video_sees) | (own & (video_sees | (gk == ACTION)
+                                                                | (gk == STATE))))
     readers = (touch_q | (gq == ACTION)) & ~cq & (past | own)
-    if not actions_read_future_touch:
-        readers &= ~((gq == ACTION) & (gk == FUTURE_TACTILE))
     allowed = clean_video | clean_touch | noisy_video | readers
     return allowed | torch.eye(len(layout), dtype=torch.bool)
 
 
-def bias_matrix(layout: TokenLayout, block_bias: torch.Tensor, latents_per_block: int,
-                keys: str = "future") -> torch.Tensor:
-    """Touch-aware bias B^tau (Eq. 13 / S8): (B, N, N), zero except action -> touch of its block.
-
-    block_bias: (B, C) with b_c for blocks 1..C. An action query of block i receives b_i on the
-    tactile keys of block i, its noisy future touch (`keys="future"`, Eq. 13 indexes the bias by
-    the key's block). `"future+anchor"` also biases the clean touch at its anchor u_i, the
-    newest clean latent frame it may read ((i - 1) L), which belongs to block i - 1.
-    """
-    if keys not in BIAS_KEYS:
-        raise ValueError(f"bias keys must be one of {BIAS_KEYS}, got {keys=}")
-    g, b, f = layout.group, layout.block, layout.frame
-    is_action_q = (g == ACTION)[:, None]
-    hit = (g == FUTURE_TACTILE)[None, :] & (b[None, :] == b[:, None])
-    if keys == "future+anchor":
-        hit = hit | ((g == TACTILE_HISTORY)[None, :]
-                     & (f[None, :] == (b[:, None] - 1) * latents_per_block))
-    hit = is_action_q & hit  # (N, N)
-    per_query = block_bias.gather(1, (b - 1).clamp(min=0)[None].expand(block_bias.shape[0], -1))
-    return hit[None] * per_query[:, :, None]  # (B, N, N)
+def bias_matrix(layout: TokenLayout, block_bias: torch.Tensor) -> torch.Tensor:
+    """I^c b_c of eq:biased_attention: (B, C) block biases -> (B, N, N), b_i on the logits of
+    each action query of block i reading a tactile key of block i (its noisy future touch)."""
+    g, b = layout.group, layout.block
+    hit = (g == ACTION)[:, None] & (g == FUTURE_TACTILE)[None, :] & (b[:, None] == b[None, :])
+    index = (b - 1).clamp(min=0)[None].expand(block_bias.shape[0], -1)
+    return hit[None] * block_bias.gather(1, index)[:, :, None]
 
 
-def additive_mask(allowed: torch.Tensor, bias: torch.Tensor | None = None,
-                  dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """Allowed-matrix (N, N) and optional bias (B, N, N) -> SDPA float mask (B or 1, 1, N, N)."""
-    mask = torch.zeros(allowed.shape, dtype=dtype, device=allowed.device)
-    mask = mask.masked_fill(~allowed, float("-inf"))[None]
-    if bias is not None:
-        mask = mask + bias.to(dtype)
-    return mask[:, None]
+def additive_mask(allowed: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """Allowed-matrix (N, N) and optional bias (B, N, N) -> the float mask (B or 1, 1, N, N)
+    that eq:appendix_attention_logit adds to q k / sqrt(d): M^causal + M^vc + B^tau."""
+    mask = torch.zeros(allowed.shape, device=allowed.device).masked_fill(~allowed, -torch.inf)
+    return (mask[None] if bias is None else mask + bias)[:, None]
 
 
 def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor,
@@ -201,13 +151,11 @@ def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor
     """
     if backend == "sdpa":
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask.to(q.dtype))
-    if backend == "flex":
-        from torch.nn.attention.flex_attention import flex_attention
+    from torch.nn.attention.flex_attention import flex_attention
 
-        table = mask.expand(q.shape[0], 1, -1, -1)[:, 0].to(q.dtype)  # (B, Nq, Nk)
+    table = mask.expand(q.shape[0], 1, -1, -1)[:, 0].to(q.dtype)  # (B, Nq, Nk)
 
-        def score_mod(score, b, h, q_idx, kv_idx):
-            return score + table[b, q_idx, kv_idx]
+    def score_mod(score, b, h, q_idx, kv_idx):
+        return score + table[b, q_idx, kv_idx]
 
-        return flex_attention(q, k, v, score_mod=score_mod)
-    raise ValueError(f"attention backend must be 'sdpa' or 'flex', got {backend=}")
+    return flex_attention(q, k, v, score_mod=score_mod)

@@ -10,7 +10,6 @@ import torch
 import torch.nn.functional as F
 
 GREY_WEIGHTS = (0.299, 0.587, 0.114)
-PROXY_WEIGHT = 0.05  # Eq. 15: L_F = 0.05 SmoothL1(F_hat, F*)
 
 
 def grey(img: torch.Tensor) -> torch.Tensor:
@@ -35,13 +34,15 @@ def _phi_sensor(prev: torch.Tensor, cur: torch.Tensor, eps: float) -> torch.Tens
     d_i = cur - prev
     g_x, g_y = _ddx(cur), _ddy(cur)
     norm = torch.sqrt(g_x**2 + g_y**2 + eps)
-    u_x, u_y = d_i * g_x / norm, d_i * g_y / norm  # App. B, gradient-aligned deformation field
+    u_x, u_y = d_i * g_x / norm, d_i * g_y / norm  # eq:appendix_deformation_field
     div = _ddx(u_x) + _ddy(u_y)
+    # eq:appendix_single_sensor_proxy
     return torch.stack([u_x.mean((-2, -1)), u_y.mean((-2, -1)), div.mean((-2, -1))], dim=-1)
 
 
 def phi(prev: torch.Tensor, cur: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
-    """Phi on tactile mosaics (..., 3, H, W) in [0, 1], left half = left sensor -> (..., 6).
+    """Phi on tactile mosaics (..., 3, H, W) in [0, 1], left half = left sensor -> (..., 6),
+    ordered as eq:appendix_proxy_order.
 
     Each sensor is differentiated on its own half, so the seam between them adds nothing.
     """
@@ -55,7 +56,7 @@ def phi(prev: torch.Tensor, cur: torch.Tensor, eps: float = 1e-6) -> torch.Tenso
 
 
 def transition_proxy(frames: torch.Tensor, blocks: int) -> torch.Tensor:
-    """Eq. S9: Phi over consecutive frames, grouped by causal block.
+    """eq:appendix_proxy_sequence: Phi over consecutive frames, grouped by causal block.
 
     frames: (B, 1 + blocks * n, 3, H, W), frame 0 the condition -> (B, blocks, n, 6), where block c
     holds Phi(I_{u_c}, I_{u_c + 1}), ..., Phi(I_{u_c + n - 1}, I_{u_c + n}).
@@ -64,9 +65,25 @@ def transition_proxy(frames: torch.Tensor, blocks: int) -> torch.Tensor:
     return f.unflatten(1, (blocks, -1))
 
 
+def predicted_proxy(vae, zt: torch.Tensor, x0_hat: torch.Tensor, blocks: int,
+                    latents_per_block: int) -> torch.Tensor:
+    """eq:predicted_proxy: Phi over touch decoded by the frozen `vae` -> (B, C, n, 6).
+
+    zt: observed tactile latents (B, z, 1 + C L, h, w); x0_hat: the predicted clean future
+    (B, z, C L, h, w). Block c is decoded after the observed latents of blocks < c, so its
+    first transition starts at the observed anchor I_{u_c}, as teacher forcing conditions it.
+    """
+    lpb, frames = latents_per_block, []
+    for c in range(blocks):
+        lat = torch.cat([zt[:, :, :1 + c * lpb], x0_hat[:, :, c * lpb:(c + 1) * lpb]], dim=2)
+        frames.append(vae.decode(lat)[:, :, -(4 * lpb + 1):])  # I_{u_c}, then block c's frames
+    frames = (torch.stack(frames, dim=1).transpose(2, 3) + 1) / 2  # (B, C, n + 1, 3, H, W)
+    return phi(frames[:, :, :-1], frames[:, :, 1:])
+
+
 def observed_proxy(frames: torch.Tensor, prev_frame: torch.Tensor, blocks: int,
                    frames_per_block: int) -> torch.Tensor:
-    """Eq. S10: F_c^obs = Phi(I_{u_c - n}, I_{u_c}), one non-adjacent difference per block.
+    """eq:observed_force: F_c^obs = Phi(I_{u_c - n}, I_{u_c}), one non-adjacent difference.
 
     frames: (B, T, 3, H, W) observed frames with frame 0 at anchor u_1 = 0 and u_c = (c - 1) n,
     n = frames_per_block; prev_frame: (B, 3, H, W), the frame n steps before frame 0.
@@ -80,14 +97,15 @@ def observed_proxy(frames: torch.Tensor, prev_frame: torch.Tensor, blocks: int,
 
 def touch_bias(f_obs: torch.Tensor, alpha: float, theta: float, temperature: float,
                b_max: float) -> torch.Tensor:
-    """Eq. S7: b_c = clip(alpha * tanh(ReLU(||F_obs||_2 - theta) / T), 0, b_max), detached."""
+    """eq:appendix_touch_bias (eq:force_score, then eq:bias_map):
+    b_c = clip(alpha * tanh(ReLU(||F_obs||_2 - theta) / T), 0, b_max), from detached F_obs."""
     score = torch.tanh(F.relu(f_obs.detach().norm(dim=-1) - theta) / temperature)
     return (alpha * score).clamp(0.0, b_max)
 
 
-def proxy_loss(f_hat: torch.Tensor, f_star: torch.Tensor, weight: float = PROXY_WEIGHT,
+def proxy_loss(f_hat: torch.Tensor, f_star: torch.Tensor,
                valid: torch.Tensor | None = None) -> torch.Tensor:
-    """Eq. 15: weight * SmoothL1(F_hat, F*) on (B, C, n, 6) proxies.
+    """L_proxy = SmoothL1(F_hat, F*) on (B, C, n, 6) proxies; eq:force_loss weighs it by 0.05.
 
     valid: optional bool (B, C, n), False for transitions into frames past an episode's end.
     Each sample averages over its valid elements, then samples are averaged; with every
@@ -96,4 +114,4 @@ def proxy_loss(f_hat: torch.Tensor, f_star: torch.Tensor, weight: float = PROXY_
     err = F.smooth_l1_loss(f_hat, f_star, reduction="none").mean(-1)  # (B, C, n)
     valid = torch.ones_like(err) if valid is None else valid.to(err.dtype)
     per_sample = (err * valid).sum((1, 2)) / valid.sum((1, 2)).clamp(min=1)
-    return weight * per_sample.mean()
+    return per_sample.mean()

@@ -21,11 +21,11 @@ import time
 import numpy as np
 import torch
 import torch.distributed as dist
+import torch.nn.functional as F
 from tqdm import tqdm
 
-from tactile_wam import (RUN_DIR, VARIANTS, Config, TactileWAM, load_checkpoint,
-                         load_wan_backbone, noise_streams, normalize, read_state_dict, tokenize,
-                         to_unit, vae_input)
+from tactile_wam import (VARIANTS, WAN_BACKBONE, Config, TactileWAM, normalize, tokenize, to_unit,
+                         vae_input)
 
 SEED = 42
 DATA_DIR = "data"
@@ -41,6 +41,186 @@ def log0(*args):
     if not dist.is_initialized() or dist.get_rank() == 0:
         print(*args, flush=True)
 
+# ----------------------------------------------------------------------------- batch contract
+
+
+def batch_spec(cfg: Config) -> dict:
+    """key -> (shape with None for free sizes, dtype, (low, high) or None)."""
+    t, c, k, d = cfg.frames, cfg.blocks, cfg.actions, cfg.action_dim
+    spec = {
+        "video": ((None, t, 3, None, None), torch.uint8, None),
+        "state": ((None, c, d), torch.float32, (-1.0, 1.0)),
+        "action": ((None, k, d), torch.float32, (-1.0, 1.0)),
+        "action_mask": ((None, k, d), torch.bool, None),
+        "text_tokens": ((None, cfg.text_len), torch.int64, (0, 255)),
+    }
+    if cfg.parts.tactile:
+        spec["tactile"] = ((None, t, 3, None, None), torch.uint8, None)
+        spec["tactile_prev"] = ((None, 3, None, None), torch.uint8, None)
+    return spec
+
+
+def check_batch(cfg: Config, batch: dict) -> int:
+    """Raise ValueError naming the first bad key; return the batch size."""
+    spec = batch_spec(cfg)
+    latent = (None, cfg.latent_channels, cfg.latent_frames)
+    optional = {"video_latents": (latent + cfg.latent_hw(cfg.image_size), torch.float32, None),
+                "tactile_latents": (latent + cfg.latent_hw(cfg.tactile_size), torch.float32, None),
+                "frame_valid": ((None, cfg.frames), torch.bool, None),
+                "tactile_proxy": ((None, cfg.blocks, cfg.frames_per_block, 6), torch.float32, None),
+                "touch_bias": ((None, cfg.blocks), torch.float32, None)}
+    spec.update({k: v for k, v in optional.items() if k in batch})
+    size = None
+    for key, (shape, dtype, bounds) in spec.items():
+        if key not in batch:
+            raise ValueError(f"batch is missing {key!r}: expected {dtype} of shape {shape}")
+        x = batch[key]
+        want = ("B",) + tuple(shape[1:])
+        if not isinstance(x, torch.Tensor) or x.dtype != dtype or x.ndim != len(shape) or any(
+                s is not None and s != n for s, n in zip(shape, x.shape)):
+            got = (x.dtype, tuple(x.shape)) if isinstance(x, torch.Tensor) else type(x)
+            raise ValueError(f"batch[{key!r}]: expected {dtype} of shape {want}, got {got}")
+        size = size or x.shape[0]
+        if x.shape[0] != size:
+            raise ValueError(f"batch[{key!r}] has batch size {x.shape[0]}, expected {size}")
+        if x.is_floating_point() and not torch.isfinite(x).all():
+            raise ValueError(f"batch[{key!r}] contains NaN or inf")
+        if bounds and x.numel() and (x.min() < bounds[0] or x.max() > bounds[1]):
+            raise ValueError(f"batch[{key!r}] must lie in [{bounds[0]}, {bounds[1]}], "
+                             f"got [{x.min().item()}, {x.max().item()}]")
+    return size
+
+
+def example_batch(cfg: Config, batch_size: int = 2, seed: int = 0) -> dict:
+    """A valid random batch for any preset and variant (smooth images, so Phi is not noise)."""
+    g = torch.Generator().manual_seed(seed)
+
+    def frames(lead, size):
+        coarse = torch.rand(*lead, 3, size[0] // 4, size[1] // 4, generator=g)
+        up = F.interpolate(coarse.flatten(0, -4), size=size, mode="bilinear")
+        return (255 * up).round().to(torch.uint8).unflatten(0, lead)
+
+    b, k, d = batch_size, cfg.actions, cfg.action_dim
+    mask = torch.ones(b, k, d, dtype=torch.bool)
+    mask[..., -1] = False  # the 7-D action is zero-padded to D_a = 8
+    return {
+        "video": frames((b, cfg.frames), cfg.image_size),
+        "tactile": frames((b, cfg.frames), cfg.tactile_size),
+        "tactile_prev": frames((b,), cfg.tactile_size),
+        "state": torch.rand(b, cfg.blocks, d, generator=g) * 2 - 1,
+        "action": (torch.rand(b, k, d, generator=g) * 2 - 1) * mask,
+        "action_mask": mask,
+        "text_tokens": tokenize(["insert the peg into the hole"] * b, cfg.text_len),
+    }
+
+
+RUN_DIR = "runs"  # train.py writes runs/<name>/ckpt.pt; eval.py finds checkpoints here
+
+
+NOISE_STREAMS = ("index", "level", "video", "tactile", "action")
+
+
+def noise_streams(seed: int) -> dict:
+    """One generator per random draw of training: batch indices, noise levels, each noise.
+
+    Separate streams make variants with and without touch, trained with one seed, see the same
+    samples in the same order with the same levels and video and action noise (paired
+    ablations); a single generator would shift every draw after the first tactile noise.
+    """
+    return {name: torch.Generator().manual_seed(seed * len(NOISE_STREAMS) + i)
+            for i, name in enumerate(NOISE_STREAMS)}
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+# Config options that were tried and left the code after commit e5ff1a1, at the paper's values;
+# a checkpoint made before then loads when it holds these values.
+RETIRED_OPTIONS = {"state_in_actions": False, "action_change_weight": 0.0,
+                   "actions_read_future_touch": True, "videoclean_rule": "literal",
+                   "bias_keys": "future", "proxy_anchor": "observed"}
+
+
+def load_checkpoint(path: str, cfg: Config | None = None) -> dict:
+    """Load a checkpoint, with a clear error for a truncated file or a mismatched config."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise
+    except Exception as err:
+        raise ValueError(f"checkpoint {path} is truncated or corrupt ({type(err).__name__}: "
+                         f"{err}); delete it or train again") from err
+    if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
+        raise ValueError(f"checkpoint {path} has no model/config entries: not a Tactile-WAM run")
+    for key, paper in RETIRED_OPTIONS.items():
+        value = ckpt["config"].pop(key, paper)
+        if value != paper:
+            raise ValueError(f"checkpoint {path} was trained with {key}={value!r}, an option "
+                             f"tried and not adopted; load it at commit e5ff1a1")
+    if cfg is not None:
+        diff = {k: (v, cfg.to_dict().get(k)) for k, v in ckpt["config"].items()
+                if cfg.to_dict().get(k) != v and k != "grad_checkpoint"}
+        if diff:
+            lines = ", ".join(f"{k}: checkpoint {a!r} vs requested {b!r}" for k, (a, b) in
+                              diff.items())
+            raise ValueError(f"checkpoint {path} does not match the config ({lines})")
+    return ckpt
+
+
+# Raw weights won over their EMA on the validation seeds (README); eval.py's --weights default.
+DEFAULT_WEIGHTS = "raw"
+
+
+def model_from_checkpoint(ckpt: dict, weights: str = DEFAULT_WEIGHTS) -> TactileWAM:
+    """Rebuild the model of a checkpoint; weights 'ema' or 'raw'."""
+    model = TactileWAM(Config(**ckpt["config"]))  # Config turns the saved sizes into tuples
+    model.load_state_dict(ckpt["model"])
+    if weights == "ema":
+        model.load_state_dict(ckpt["ema"], strict=False)
+    model.vae.freeze()
+    return model.eval()
+
+
+def read_state_dict(path: str) -> dict:
+    """A state dict from a .pt / .pth / .bin file, a .safetensors file or a folder of shards."""
+    if os.path.isdir(path):
+        shards = sorted(glob.glob(os.path.join(path, "*.safetensors"))) or sorted(
+            glob.glob(os.path.join(path, "*.pt")) + glob.glob(os.path.join(path, "*.bin")))
+        if not shards:
+            raise ValueError(f"{path} holds no *.safetensors, *.pt or *.bin state dict shards")
+        return {k: v for shard in shards for k, v in read_state_dict(shard).items()}
+    if path.endswith(".safetensors"):
+        try:
+            from safetensors.torch import load_file
+        except ImportError as err:
+            raise ValueError(f"reading {path} needs the safetensors package "
+                             f"(pip install safetensors), or convert it to a .pt file") from err
+        return load_file(path)
+    sd = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
+        raise ValueError(f"{path} is not a state dict of tensors")
+    return sd
+
+
+def load_wan_backbone(model: TactileWAM, state_dict: dict) -> tuple:
+    """Load a Wan2.2-TI2V-5B `WanModel` state dict into the backbone (our names are Wan's).
+
+    The new modules (touch, action and state tokenisers and heads) keep their initialisation.
+    Returns (missing, unexpected): backbone keys the file lacks, and its keys we do not use.
+    A shape mismatch raises, naming every mismatched key.
+    """
+    own = {k: v for k, v in model.state_dict().items() if k.split(".")[0] in WAN_BACKBONE}
+    missing = sorted(set(own) - set(state_dict))
+    unexpected = sorted(set(state_dict) - set(own))
+    bad = [f"{k}: file {tuple(state_dict[k].shape)} vs model {tuple(v.shape)}"
+           for k, v in own.items() if k in state_dict and state_dict[k].shape != v.shape]
+    if bad:
+        raise ValueError("the backbone's shapes do not match the state dict: " + "; ".join(bad))
+    model.load_state_dict({k: state_dict[k] for k in own if k in state_dict}, strict=False,
+                          assign=next(iter(own.values())).is_meta)
+    return missing, unexpected
+
+
 # ----------------------------------------------------------------------------- data
 
 
@@ -48,20 +228,21 @@ def demos(task: str, episodes: int, seed: int, size: tuple) -> list:
     """Expert demonstrations for `task`, collected once and cached under data/ (a collection
     that was killed resumes where it stopped)."""
     import envs
+    from tasks import collect
 
     out = os.path.join(DATA_DIR, f"{task}-v{envs.VERSION}-{episodes}ep-seed{seed}-"
                                  f"{size[0]}x{size[1]}")
     paths = sorted(glob.glob(os.path.join(out, "*.npz")))
     if len(paths) != episodes:
         workers = min(4, os.cpu_count() or 1)  # the files do not depend on it (tested)
-        paths = envs.collect(task, episodes, seed, out, workers=workers, rgb_size=size,
-                             tactile_size=size)
+        paths = collect(task, episodes, seed, out, workers=workers, rgb_size=size,
+                        tactile_size=size)
     return [load_demo(p, task, size) for p in paths]
 
 
 def load_demo(path: str, task: str, size: tuple) -> dict:
     """One demo .npz as a dict, checked to be whole and of `task` at `size` (H, W)."""
-    import envs
+    from tasks import TASKS
 
     redo = (f"delete it (or its folder {os.path.dirname(path)}/) and run again to re-collect "
             f"only what is missing")
@@ -74,7 +255,7 @@ def load_demo(path: str, task: str, size: tuple) -> dict:
     missing = {"rgb", "tactile", "state", "action", "instruction"} - set(ep)
     if missing:
         raise ValueError(f"demo {path} lacks the keys {sorted(missing)}; {redo}")
-    want = envs.TASKS[task].instruction
+    want = TASKS[task].instruction
     if str(ep["instruction"]) != want:
         raise ValueError(f"demo {path} is not of task {task!r}: its instruction is "
                          f"{str(ep['instruction'])!r}, {task!r}'s is {want!r}; {redo}")
@@ -140,6 +321,7 @@ class Windows:
         if self.precomputed is not None:
             idx = torch.as_tensor(indices)
             out.update({k: v[idx] for k, v in self.precomputed.items()})
+        check_batch(self.cfg, out)
         return out
 
     @torch.no_grad()
@@ -290,11 +472,18 @@ def load_training_state(model, opt, ema: dict, ckpt: dict, fsdp: bool):
 
 def init_weights(path: str, model: TactileWAM) -> dict:
     """The state dict --init-from names. A run's checkpoint gives its raw weights, and only if
-    it shares this run's frozen VAE: its backbone learned that VAE's latents."""
+    it shares this run's frozen VAE: its backbone learned that VAE's latents. A Wan2.2 state
+    dict loads with a warning: its backbone learned the latents of Wan2.2's VAE, not the
+    stand-in's that it is shown here."""
     try:
-        return read_state_dict(path)
+        state_dict = read_state_dict(path)
     except pickle.UnpicklingError:  # more than tensors: a run's checkpoint, or no state dict
         ckpt = load_checkpoint(path)
+    else:
+        log0(f"warning: --init-from {path}: this run's latents come from the stand-in VAE, not "
+             f"from Wan2.2's, so the Wan backbone reads latents of another VAE than the one it "
+             f"was trained on; only a real Wan2.2 VAE would make its weights meaningful")
+        return state_dict
     own = model.vae.state_dict()
     theirs = {k.removeprefix("vae."): v for k, v in ckpt["model"].items() if k.startswith("vae.")}
     if theirs.keys() != own.keys() or not all(torch.equal(v, own[k]) for k, v in theirs.items()):
@@ -400,12 +589,12 @@ def _typed_like(value, default, where: str):
 
 def check_args(args):
     """Unknown tasks or variant fail before anything is collected or written."""
-    import envs
+    from tasks import TASKS
 
-    unknown = [t for t in args.tasks.split(",") if t not in envs.TASKS]
+    unknown = [t for t in args.tasks.split(",") if t not in TASKS]
     if unknown:
         raise ValueError(f"--tasks {args.tasks!r}: unknown task(s) {unknown}; valid tasks: "
-                         f"{', '.join(sorted(envs.TASKS))} (comma-separated)")
+                         f"{', '.join(sorted(TASKS))} (comma-separated)")
     if args.variant not in VARIANTS:
         raise ValueError(f"--variant {args.variant!r} is unknown; valid variants: "
                          f"{', '.join(sorted(VARIANTS))}")
@@ -564,7 +753,7 @@ def main(argv=None):
             log_file.write(json.dumps(row) + "\n")
             log_file.flush()
             bar.set_postfix_str(f"loss {logs['loss']:.4f} | video {logs['video']:.4f} | "
-                                f"touch {logs['tactile']:.4f} | action {logs['action']:.4f} | "
+                                f"touch {logs.get('tactile', 0.0):.4f} | action {logs['action']:.4f} | "
                                 f"{1000 * dt:.0f} ms/it")
         if step % args.ckpt_every == 0:
             save()
