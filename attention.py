@@ -1,15 +1,13 @@
 """Token groups, the block-causal teacher-forcing mask, VideoClean and the touch-aware bias.
 
-Blocks: 0 is the clean condition (latent frame 0 and the current state); blocks 1..C are the
-future. As in DreamZero's teacher forcing, the sequence holds clean copies of video and touch
-for blocks 0..C-1 (the observed past) and noisy copies for blocks 1..C. Inside each part the
-tokens are grouped by modality and ordered by block (paper App. B). The clean part comes first,
+Block 0 is the clean condition (latent frame 0 and the current state); blocks 1..C are the
+future. As in DreamZero's teacher forcing, the sequence holds clean copies of blocks 0..C-1 (the
+observed past) and noisy copies of blocks 1..C, each grouped by modality and ordered by block:
 
     [clean video] [clean touch] | [noisy video] [noisy touch] [action] [state]
 
-so that at inference the observed past is a prefix whose keys and values are cached. Attention
-with a mask and per-token RoPE positions does not see the order, so this is the paper's layout.
-
+The clean part comes first, so at inference the past is a prefix whose keys and values are
+cached; attention with a mask and per-token RoPE does not see the order (paper App. B).
 Who may read whom, for a query of block i (every token also reads itself):
 
     clean video     clean video of blocks <= i
@@ -45,11 +43,10 @@ class TokenLayout:
 
     def __post_init__(self):
         # Each (group, clean) run is contiguous, so the model reads its tokens as a slice.
-        self.runs, start = [], 0
-        key = torch.stack([self.group, self.clean.long()], 1).tolist()
+        key, self.runs, start = list(zip(self.group.tolist(), self.clean.tolist())), [], 0
         for i in range(1, len(key) + 1):
             if i == len(key) or key[i] != key[start]:
-                self.runs.append((key[start][0], bool(key[start][1]), slice(start, i)))
+                self.runs.append((*key[start], slice(start, i)))
                 start = i
 
     def __len__(self):
@@ -64,11 +61,8 @@ class TokenLayout:
                            self.frame[keep], self.patch[keep])
 
     def levels(self, block_level: torch.Tensor) -> torch.Tensor:
-        """Per-token noise levels (B, N) from per-block levels (B, C): 0 on clean copies.
-
-        Noisy video and touch, actions and the state take their block's level; DreamZero gives
-        a state token its block's action timestep.
-        """
+        """Per-token noise levels (B, N) from per-block levels (B, C): 0 on clean copies, else
+        the block's level (DreamZero gives a state token its block's action timestep)."""
         dev = block_level.device
         index = (self.block.to(dev) - 1).clamp(min=0).expand(block_level.shape[0], -1)
         return torch.where(self.clean.to(dev), 0.0, block_level.gather(1, index))
@@ -144,11 +138,8 @@ def additive_mask(allowed: torch.Tensor, bias: torch.Tensor | None = None) -> to
 
 def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor,
            backend: str = "sdpa") -> torch.Tensor:
-    """q, k, v: (B, H, N, d); mask: additive (B or 1, 1, Nq, Nk) -> (B, H, Nq, d).
-
-    `sdpa` is the reference path on every device. `flex` runs FlexAttention with the same
-    additive mask as a score_mod (CUDA training; forward only on CPU) and must match it.
-    """
+    """q, k, v: (B, H, N, d); mask: additive (B or 1, 1, Nq, Nk) -> (B, H, Nq, d). `sdpa` is
+    the reference path; `flex` (CUDA) adds the same mask as a FlexAttention score_mod."""
     if backend == "sdpa":
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask.to(q.dtype))
     from torch.nn.attention.flex_attention import flex_attention

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 import envs
+from tasks import TASKS, collect, make
 
 PAPER_SIZE = (160, 320)  # (H, W) of the paper's video frames and tactile mosaics
 RUNAWAY_N = 200.0  # a pad force above this at a control step counts as a runaway contact
@@ -44,7 +45,7 @@ import json, sys, time
 sys.path.insert(0, sys.argv[1])
 import torch
 import eval as evaluation
-from tactile_wam import load_checkpoint, model_from_checkpoint
+from train import load_checkpoint, model_from_checkpoint
 
 ckpt_path, (trials, workers, threads) = sys.argv[2], map(int, sys.argv[3:6])
 torch.set_num_threads(threads)
@@ -83,7 +84,8 @@ def checkout(commit: str, root: str, files=CODE_FILES) -> str:
 
 def tiny_setup(variant: str, batch_size: int):
     """Model, batch with precomputed latents and fixed noise, as train.py sees them."""
-    from tactile_wam import Config, TactileWAM, example_batch
+    from tactile_wam import Config, TactileWAM
+    from train import example_batch
 
     torch.manual_seed(0)
     cfg = Config.preset("tiny", variant=variant)
@@ -249,8 +251,8 @@ def rollout(env, seed, blind=False):
 
 def success_table(seeds):
     print(f"{'task':8s} {'expert':>12s} {'blind':>12s} {'steps':>6s}")
-    for name in envs.TASKS:
-        env = envs.make(name)
+    for name in TASKS:
+        env = make(name)
         row = []
         for blind in (False, True):
             ok = 0
@@ -268,8 +270,8 @@ def success_table(seeds):
 def speed(steps):
     """Control steps/s with physics, both pads and both camera views, one process."""
     for size in ((32, 64), PAPER_SIZE):
-        for name in envs.TASKS:
-            env = envs.make(name, rgb_size=size, tactile_size=size)
+        for name in TASKS:
+            env = make(name, rgb_size=size, tactile_size=size)
             rng = np.random.default_rng(0)
             env.reset(seed=0)
             t0 = time.perf_counter()
@@ -302,7 +304,7 @@ def eval_speed(ckpt_path, trials, threads, rounds):
     import tempfile
 
     import eval as evaluation
-    from tactile_wam import load_checkpoint, model_from_checkpoint
+    from train import load_checkpoint, model_from_checkpoint
 
     ckpt_path = ckpt_path or evaluation.newest_checkpoint("peg")
     if ckpt_path is None:
@@ -344,7 +346,7 @@ def eval_speed(ckpt_path, trials, threads, rounds):
         print(f"{trials} trials, parallel {parallel:3d}, {how}: "
               f"{time.perf_counter() - t:6.1f} s, {wins}/{trials} successes")
     t = time.perf_counter()
-    for env in [envs.make(task, rgb_size=model.cfg.image_size) for _ in range(10)]:
+    for env in [make(task, rgb_size=model.cfg.image_size) for _ in range(10)]:
         env.close()
     print(f"10 more envs made in {time.perf_counter() - t:.2f} s")
     first = runs[arms[0]]
@@ -357,8 +359,8 @@ def random_episodes(episodes, tasks=None) -> dict:
     force above RUNAWAY_N or an observation outside the observation space (all of them "bad");
     prints one line per task and returns {task: counts, steps and peak pad force in N}."""
     report = {}
-    for name in tasks or envs.TASKS:
-        env = envs.make(name)
+    for name in tasks or TASKS:
+        env = make(name)
         rng = np.random.default_rng(0)
         counts = dict.fromkeys(("nan", "warning", "runaway", "outside", "bad"), 0)
         peak, steps = 0.0, 0
@@ -394,7 +396,7 @@ def collect_time(task, episodes, out):
     # collect skips episodes already on disk, so only the new ones are timed.
     before = len(glob.glob(os.path.join(out, f"{task}_*.npz")))
     t0 = time.perf_counter()
-    paths = envs.collect(task, episodes, 0, out)
+    paths = collect(task, episodes, 0, out)
     ok = sum(bool(np.load(p)["success"]) for p in paths)
     print(f"collected {len(paths) - before} {task} demos in {time.perf_counter() - t0:.1f} s "
           f"({before} were already in {out}); {ok} of {len(paths)} successful")
@@ -421,7 +423,7 @@ def blind_rollouts(task, episodes, seed=CERT_SEED, max_steps=None):
     Returns ({modality: (T, N, D) float32}, hidden (N, V), hidden names, categorical flags).
     Every episode runs all max_steps, past success: an episode cut short at its success would
     show the outcome (which depends on the hidden answer) by when it stops."""
-    env = envs.make(task, max_steps=max_steps)
+    env = make(task, max_steps=max_steps)
     feats, hidden = {m: [] for m in MODALITIES}, []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
@@ -519,7 +521,7 @@ def latent_features(feats, ckpt_path, env):
     """The camera and touch frames of `feats` encoded by a trained run's frozen VAE, as the
     model sees them: {"camera latent", "touch latent": (T, N, D)}. Whether a stream's answer
     survives the encoder tells a model that cannot learn a task from one whose input lost it."""
-    from tactile_wam import load_checkpoint, model_from_checkpoint
+    from train import load_checkpoint, model_from_checkpoint
 
     model = model_from_checkpoint(load_checkpoint(ckpt_path), "raw")
     shapes = {"camera": (env.rgb_size, model.cfg.image_size),
@@ -534,7 +536,7 @@ def latent_features(feats, ckpt_path, env):
 
 
 def success_rate(task, seeds, blind):
-    env = envs.make(task)
+    env = make(task)
     ok = sum(rollout(env, seed, blind)[0] for seed in range(seeds))
     env.close()
     return ok
@@ -555,12 +557,12 @@ def certificate(tasks, episodes, seeds, latents=None):
         t0 = time.perf_counter()
         feats, hidden, names, categorical = blind_rollouts(task, episodes)
         if latents:
-            env = envs.make(task)
+            env = make(task)
             feats.update(latent_features(feats, latents.format(task=task), env))
             env.close()
         table = probe_table(feats, hidden, categorical)
         expert, blind = success_rate(task, seeds, False), success_rate(task, seeds, True)
-        touch = "yes" if envs.TASKS[task].needs_touch else "no"
+        touch = "yes" if TASKS[task].needs_touch else "no"
         for v, name in enumerate(names):
             cells = " ".join(f"{table[m, p][v]:{width[m]}.2f}" for m in streams
                              for p in PROBES)
@@ -583,7 +585,7 @@ def pictures(task, out, seed=0, columns=6):
     import plots
 
     os.makedirs(out, exist_ok=True)
-    env = envs.make(task, rgb_size=PAPER_SIZE, tactile_size=PAPER_SIZE)
+    env = make(task, rgb_size=PAPER_SIZE, tactile_size=PAPER_SIZE)
     success, steps, frames = rollout(env, seed)
     records = [evaluate.contact_record(t, info, frames[max(t - 1, 0)][0], obs)
                for t, (obs, info) in enumerate(frames)]
@@ -641,7 +643,7 @@ def main(argv=None):
     p.add_argument("--block", type=int, default=1, help=argparse.SUPPRESS)
     p.add_argument("--warmup", type=int, default=3, help=argparse.SUPPRESS)
     p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--task", default="peg", choices=sorted(envs.TASKS))
+    p.add_argument("--task", default="peg", choices=sorted(TASKS))
     p.add_argument("--tasks", default=None,
                    help="certificate, random: comma-separated (default: all)")
     p.add_argument("--seeds", type=int, default=50)
@@ -667,7 +669,7 @@ def main(argv=None):
     elif a.command == "random":
         random_episodes(a.episodes or 1000, a.tasks.split(",") if a.tasks else None)
     elif a.command == "certificate":
-        tasks = a.tasks.split(",") if a.tasks else list(envs.TASKS)
+        tasks = a.tasks.split(",") if a.tasks else list(TASKS)
         certificate(tasks, a.episodes or CERT_EPISODES, a.seeds, a.latents)
     elif a.command == "collect":
         collect_time(a.task, a.episodes or 100, os.path.join(a.out, f"demos_{a.task}"))

@@ -1,5 +1,7 @@
-"""Simulated visuo-tactile manipulation tasks (paper Sec. 5): MuJoCo scenes with a floating
-parallel-jaw gripper, two GelSight-like pads, two RGB cameras, scripted experts and demos.
+"""The simulator of the visuo-tactile tasks (paper Sec. 5): MuJoCo scenes with a floating
+parallel-jaw gripper, two GelSight-like pads and two RGB cameras, and TactileEnv, the
+gymnasium.Env of one task. tasks.py holds the tasks, their experts and demos, and TASKS; it
+builds on this file, which never imports it.
 
 Conventions (all tasks)
   action  (7,) float in [-1, 1], out-of-range values clipped: [dx, dy, dz, droll, dpitch, dyaw,
@@ -18,27 +20,14 @@ Conventions (all tasks)
           depth (2, TAXELS, TAXELS) m, success bool.
   timing  every task: CONTROL_HZ = 10 control steps (= video and tactile frames) per second,
           SUBSTEPS physics steps of TIMESTEP_S each; env.max_steps bounds an episode.
-  API     make(name, **options) -> env, a gymnasium.Env; gymnasium.make("TactileWAM/<name>-v0",
-          **options) builds it inside Gymnasium's checking wrappers.
+  API     tasks.make(name, **options) -> TactileEnv(tasks.TASKS[name], **options);
+          gymnasium.make("TactileWAM/<name>-v0", **options) (registered by importing tasks)
+          builds it inside Gymnasium's checking wrappers.
           env.reset(seed=None, options=None) -> (obs, info) (options is unused);
           env.step(action) -> (obs, reward, terminated, truncated, info), reward = success,
           terminated on success. The same seed replays the same episode bit for bit.
-
-Tasks (TASKS in tasks.py; env.hidden() gives what only touch reveals, and the tactile-blind
-expert assumes instead)
-  peg     grasped square peg, 1.5 mm clearance; in-hand offset and tilt -> centred, aligned.
-  usb     flat plug, 0.8 mm clearance, socket turned up to 0.5 rad; in-hand offset and tilt.
-  power   two-prong plug, socket turned up to 90 deg either way round (marked, visible);
-          in-hand offset and tilt.
-  lift    fragile box of unknown mass: slips if gripped too weakly, fails above 1.6x the
-          grip its weight needs -> the grip for the heaviest box.
-  sort    look-alike boxes of three weights, one bin each -> the medium one.
-  search  a table-coloured box in the dark, anywhere along a 5 cm line, to be put in a tight
-          tray -> the line's centre.
-  pick    control task (needs_touch False): a box in plain view, picked up.
 """
 import functools
-import glob
 import operator
 import os
 
@@ -345,8 +334,8 @@ class Views:
 class TactileEnv(gymnasium.Env):
     """A Gymnasium env of one task (see module docstring for spaces and units).
 
-    task: a Task or the name of one in TASKS. render() returns the noise-free [front | wrist]
-    views above the [left | right] pads, (H + Ht', W, 3) uint8.
+    task: a tasks.Task (tasks.make builds one by name). render() returns the noise-free
+    [front | wrist] views above the [left | right] pads, (H + Ht', W, 3) uint8.
     """
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
 
@@ -358,7 +347,6 @@ class TactileEnv(gymnasium.Env):
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode must be None or one of "
                              f"{self.metadata['render_modes']}, got {render_mode!r}")
-        task = TASKS[task] if isinstance(task, str) else task
         self.task = task
         self.dim = dim or task.always_dim
         self.rgb_size, self.tactile_size = tuple(rgb_size), tuple(tactile_size)
@@ -631,131 +619,8 @@ def opening_to_grip(opening):
     return float(np.clip((OPEN_MAX_M + CLOSED_M - 2 * opening) / (OPEN_MAX_M - CLOSED_M), -1, 1))
 
 
-from tasks import TASKS  # noqa: E402 (tasks.py builds its scenes with the helpers above)
-
-
-def make(name, **options):
-    """The bare env of a task (no Gymnasium wrappers). Options: rgb_size, tactile_size, dim,
-    max_steps, render_mode. gymnasium.make("TactileWAM/<name>-v0", **options) builds the same
-    env inside Gymnasium's checking wrappers."""
-    if name not in TASKS:
-        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(sorted(TASKS))}")
-    return TactileEnv(TASKS[name], **options)
-
-
 def expert_policy(env, blind=False):
     """Scripted expert on privileged state: a callable obs -> action (7,) float32. blind=True
     uses nominal values for what only touch reveals (in-hand pose, slip, stiffness, hidden
     position)."""
     return env.task.expert(env, blind)
-
-
-# ----------------------------------------------------------------------------- demonstrations
-NOISE_STD = 0.1  # executed-action noise on the used motion dims (labels stay clean)
-
-
-def collect(task, episodes, seed, out_dir, noise_std=NOISE_STD, workers=1, **options):
-    """Record expert demonstrations, one .npz per episode; returns the paths of all of them.
-
-    The executed action is the expert's plus Gaussian noise (not on grip), while the stored
-    label is the expert's own action at every visited state, so demos show corrections.
-    Keys: rgb (T+1, H, W, 3) uint8, tactile (T+1, Ht, Wt, 3) uint8, state (T+1, 8) float32,
-    action (T, 8) float32 expert labels zero-padded, executed (T, 8) float32, action_mask (8,),
-    state_mask (8,) bool, instruction str, normal_force (T+1, 2) N, slip (T+1, 2) m/s,
-    shear (T+1, 2, 2) m, depth (T+1, 2, TAXELS, TAXELS) m, success bool, seed int,
-    control_hz int. Episode i uses reset seed and noise drawn from (seed, i): reproducible.
-    Each file is written to a temporary name and renamed, so a killed collection leaves only
-    whole episodes; run again, it skips them and gives the files of an uninterrupted run. Two
-    runs collecting the same set side by side (a sweep's variants of one seed) leave each
-    other's temporary files alone and write the same files.
-    `workers` > 1 records episodes in that many processes; as each episode depends on (seed,
-    i) alone, the files hold the same arrays as a serial collection's (tested).
-    """
-    from tqdm import tqdm
-
-    os.makedirs(out_dir, exist_ok=True)
-    for stale in glob.glob(os.path.join(out_dir, f"{task}_*.npz.tmp*")):
-        if not _alive(int(stale.rsplit(".tmp", 1)[1])):  # a killed write, not another run's
-            os.remove(stale)
-    paths = [os.path.join(out_dir, f"{task}_{i:05d}.npz") for i in range(episodes)]
-    todo = [i for i, p in enumerate(paths) if not os.path.exists(p)]
-    job = functools.partial(_collect_episodes, task, seed, out_dir, noise_std, options)
-    chunks = [todo[k : k + 10] for k in range(0, len(todo), 10)]  # an env per chunk
-    bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"collect {task}")
-    if workers > 1 and len(chunks) > 1:
-        import multiprocessing
-
-        with multiprocessing.get_context("spawn").Pool(workers) as pool:
-            for done in pool.imap_unordered(job, chunks):
-                bar.update(len(done))
-    else:
-        for chunk in chunks:
-            bar.update(len(job(chunk)))
-    bar.close()
-    return paths
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        pass  # another user's process
-    return True
-
-
-def _collect_episodes(task, seed, out_dir, noise_std, options, indices):
-    """Record episodes `indices` of a collection (see collect); returns their paths."""
-    env = make(task, **options)
-    noise_mask = env.action_mask.copy()
-    noise_mask[6:] = False
-    paths = []
-    for i in indices:
-        path = os.path.join(out_dir, f"{task}_{i:05d}.npz")
-        paths.append(path)
-        ep_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
-        noise_rng = np.random.default_rng([seed, i, 1])
-        obs, info = env.reset(seed=ep_seed)
-        policy = expert_policy(env)
-        frames = {k: [obs[k]] for k in obs}
-        contact = {k: [info[k]] for k in ("normal_force", "slip", "shear", "depth")}
-        labels, executed = [], []
-        done = False
-        while not done:
-            label = np.zeros(MODEL_ACTION_DIM, dtype=np.float32)
-            label[:ACTION_DIM] = policy(obs)
-            label *= env.action_mask
-            act = label + noise_rng.normal(0.0, noise_std, MODEL_ACTION_DIM) * noise_mask
-            act = np.clip(act, -1, 1).astype(np.float32)
-            obs, _, terminated, truncated, info = env.step(act)
-            done = terminated or truncated
-            labels.append(label)
-            executed.append(act)
-            for k in frames:
-                frames[k].append(obs[k])
-            for k in contact:
-                contact[k].append(info[k])
-        tmp = f"{path}.tmp{os.getpid()}"
-        try:
-            with open(tmp, "wb") as f:  # a file object: savez would append .npz to a name
-                np.savez_compressed(
-                    f, **{k: np.stack(v) for k, v in frames.items()},
-                    **{k: np.stack(v).astype(np.float32) for k, v in contact.items()},
-                    action=np.stack(labels), executed=np.stack(executed),
-                    action_mask=env.action_mask, state_mask=env.state_mask,
-                    instruction=np.str_(env.instruction), success=np.bool_(info["success"]),
-                    seed=np.int64(ep_seed), control_hz=np.int64(CONTROL_HZ))
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-    env.close()
-    return paths
-
-
-# ----------------------------------------------------------------------------- Gymnasium
-# Every task as TactileWAM/<name>-v0. No TimeLimit wrapper: the env truncates at max_steps.
-for _name in TASKS:
-    gymnasium.register(f"TactileWAM/{_name}-v0", entry_point=f"{__name__}:TactileEnv",
-                       kwargs={"task": _name})

@@ -6,39 +6,131 @@
 
 The model policy predicts a block (video, touch, action chunk), executes the chunk (or its first
 --execute actions) and replans, with the clean past of its window as context (paper Sec. 5).
-Writes a JSON of per-trial outcomes and an MP4 of the first rollout next to the checkpoint.
-The trials run in one worker process per core, their envs in lockstep with one batched model
-call per replanning step; every trial ends as it would alone.
+Writes a JSON of per-trial outcomes next to the checkpoint, and of the first trial an MP4 (real
+above predicted), its frame of peak contact force as a PNG and its contact timeline.
+
+The file reads in the order of `main`: the checkpoint, the policy, the trials, the video. How
+the trials run side by side comes last: in one worker process per core, their envs in lockstep
+with one batched model call per replanning step; every trial ends as it would alone.
 """
 
 import argparse
 import glob
 import json
-import math
 import os
 import sys
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+import plots
 from proxy import phi
-from tactile_wam import RUN_DIR, load_checkpoint, model_from_checkpoint, normalize, tokenize
+from tactile_wam import normalize
+from train import DEFAULT_WEIGHTS, RUN_DIR, load_checkpoint, model_from_checkpoint, tokenize
 
 TOUCH_INPUTS = ("observed", "frozen", "swapped", "rest")  # what the model is shown (--touch)
 EVAL_SEED_BASE = 7_000_000  # trial i resets with seed EVAL_SEED_BASE + i; demos never use these
 VALIDATION_SEED_BASE = 8_000_000  # for choices such as EMA or raw weights, never the eval seeds
 SWAP_SEED_SHIFT = 500_000  # touch="swapped": trial i shows the first touch of seed + this + i
+REFERENCE_SIZE = (32, 64)  # camera and touch pixels of the reference policies' envs
 
 
-def wilson(k: int, n: int, z: float = 1.96) -> tuple:
-    """95 % Wilson score interval of a success rate k / n."""
-    if n == 0:
-        return 0.0, 0.0
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
+def main(argv=None):
+    args = parse_args(argv)
+    # Batched calls of a few trials are overhead-bound: a process per core beats threads.
+    torch.set_num_threads(1)
+    seed_base = VALIDATION_SEED_BASE if args.validation else EVAL_SEED_BASE
+
+    # The checkpoint and its model (the reference policies read the simulator instead).
+    model, out_dir, size, name = None, RUN_DIR, REFERENCE_SIZE, args.policy
+    if args.policy == "model":
+        ckpt_path = args.ckpt or newest_checkpoint(args.task)
+        if ckpt_path is None or not os.path.exists(ckpt_path):
+            print(f"no checkpoint trained on {args.task!r} under {RUN_DIR}/: run\n"
+                  f"    python train.py --tiny --tasks {args.task}\n"
+                  f"or pass --ckpt PATH (or --policy expert|blind|random)", file=sys.stderr)
+            return 1
+        seeds = [seed_base + i for i in range(args.trials)]
+        model = load_model(ckpt_path, args.task, args.weights, seeds)
+        out_dir, size, name = os.path.dirname(ckpt_path), model.cfg.image_size, args.weights
+    suffix = (f"{args.task}-{name}{'-dim' if args.dim else ''}"
+              f"{f'-x{args.execute}' if args.execute else ''}"
+              f"{f'-noise{args.noise_scale:g}' if args.noise_scale != 1 else ''}"
+              f"{f'-touch-{args.touch}' if args.touch != 'observed' else ''}"
+              f"{'-val' if args.validation else ''}")
+    video = None if args.no_video else os.path.join(out_dir, f"rollout-{suffix}.mp4")
+    os.makedirs(out_dir, exist_ok=True)
+
+    # N trials, each with its policy built for its seed; the first one filmed (the MP4).
+    results = run_trials(args.task, args.policy, args.trials, args.dim, model, args.execute,
+                         args.steps, video, size, seed_base, args.parallel, args.noise_scale,
+                         args.workers, args.touch)
+
+    # k/N with its Wilson interval, and the JSON of every trial.
+    k, n = sum(r["success"] for r in results), len(results)
+    lo, hi = plots.wilson(k, n)
+    line = f"{args.task}: {k}/{n} ({100 * k / n:.0f}%, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%)"
+    print(line)
+    out = args.out or os.path.join(out_dir, f"eval-{suffix}.json")
+    with open(out, "w") as f:
+        execute = (args.execute or model.cfg.execute) if model else None
+        json.dump({"task": args.task, "policy": args.policy, "dim": args.dim, "summary": line,
+                   "execute": execute, "validation": args.validation,
+                   "noise_scale": args.noise_scale, "touch": args.touch,
+                   "successes": k, "trials": n, "ckpt": args.ckpt, "results": results}, f,
+                  indent=1)
+    print(f"wrote {out}" + (f" and {video}" if video else ""))
+    return 0
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--task", default="peg")
+    p.add_argument("--policy", default="model", choices=["model", "expert", "blind", "random"],
+                   help="blind: the expert with nominal values for what only touch reveals")
+    p.add_argument("--ckpt", help="default: the newest runs/*/ckpt.pt trained on --task")
+    p.add_argument("--trials", type=int, default=50)
+    p.add_argument("--dim", action="store_true", help="dim light and camera noise")
+    p.add_argument("--execute", type=int,
+                   help="actions executed per chunk before replanning (default: the preset's)")
+    p.add_argument("--steps", type=int, help="Euler steps per block (default: the preset's)")
+    p.add_argument("--noise-scale", type=float, default=1.0,
+                   help="times the sampler's initial noise (0: deterministic); 1 won on the "
+                        "validation seeds (README)")
+    p.add_argument("--weights", default=DEFAULT_WEIGHTS, choices=["raw", "ema"],
+                   help="raw weights or their EMA; raw won on the validation seeds (README)")
+    p.add_argument("--out", help="JSON path (default: beside the checkpoint, or runs/)")
+    p.add_argument("--no-video", action="store_true")
+    p.add_argument("--parallel", type=int, default=50,
+                   help="environments run in lockstep, one batched model call per step, "
+                        "shared by the workers (at least one each); every trial's outcome is "
+                        "the same at any value")
+    p.add_argument("--workers", type=int, default=len(os.sched_getaffinity(0)),
+                   help="processes of one thread each, the trials dealt out between them "
+                        "(default: one per core); outcomes are the same at any value")
+    p.add_argument("--touch", default="observed", choices=TOUCH_INPUTS,
+                   help="what the model is shown as touch (a test-time ablation): frozen at "
+                        "the episode's first frame, another episode's first frame, or the "
+                        "resting gel")
+    p.add_argument("--validation", action="store_true",
+                   help=f"seeds {VALIDATION_SEED_BASE} + i instead of the evaluation seeds")
+    args = p.parse_args(argv)
+    from tasks import TASKS
+
+    if args.task not in TASKS:
+        raise ValueError(f"--task {args.task!r} is unknown; valid tasks: "
+                         f"{', '.join(sorted(TASKS))}")
+    if args.touch != "observed" and args.policy != "model":
+        raise ValueError(f"--touch {args.touch} ablates a model's input; --policy "
+                         f"{args.policy} reads the simulator, not touch images")
+    if args.workers < 1 or args.parallel < 1:
+        raise ValueError(f"--workers and --parallel must be >= 1, got {args.workers} and "
+                         f"{args.parallel}")
+    return args
+
+# ----------------------------------------------------------------------------- checkpoint
 
 
 def newest_checkpoint(task: str) -> str | None:
@@ -54,6 +146,26 @@ def newest_checkpoint(task: str) -> str | None:
         if task in tasks:
             found.append((os.path.getmtime(path), path))
     return max(found)[1] if found else None
+
+
+def load_model(path: str, task: str, weights: str, seeds: list):
+    """The model of checkpoint `path` with its raw or EMA weights. A checkpoint trained on
+    another task, or on any of the evaluation `seeds`, fails before any trial runs."""
+    ckpt = load_checkpoint(path)
+    tasks = ckpt.get("tasks", [])
+    if task not in tasks:
+        raise ValueError(f"checkpoint {path} was trained on {tasks}, not on {task!r}: pass "
+                         f"--task one of {tasks}, or a --ckpt trained on {task!r} "
+                         f"(python train.py --tiny --tasks {task})")
+    overlap = set(ckpt.get("train_seeds", [])) & set(seeds)
+    if overlap:
+        raise ValueError(f"evaluation seeds {sorted(overlap)} were used for training")
+    model = model_from_checkpoint(ckpt, weights)
+    print(f"checkpoint {path} (step {ckpt['step']}, variant {model.cfg.variant}, "
+          f"{weights} weights)")
+    return model
+
+# ----------------------------------------------------------------------------- policy
 
 
 def unit(img: np.ndarray) -> torch.Tensor:
@@ -160,6 +272,14 @@ class WAMPolicy:
             self.predicted = self._decode(ctx, {k: None if v is None else v[row : row + 1]
                                                 for k, v in out.items()})
 
+    def prediction(self) -> tuple:
+        """(decoded predicted (rgb, tactile) frames, Phi-hat) of the newest step, each None
+        where it was not decoded or predicted."""
+        since = len(self.obs) - 1 - self.planned_at
+        frames = (None if self.predicted is None else
+                  tuple(None if p is None else p[min(since, len(p) - 1)] for p in self.predicted))
+        return frames, None if self.phi_pred is None else self.phi_pred[since]
+
     @torch.no_grad()
     def _decode(self, ctx, out) -> list:
         """The predicted block decoded to frames: [(rgb, tactile) uint8 (H, W, 3)] per step."""
@@ -179,78 +299,6 @@ class WAMPolicy:
         return frames
 
 
-def plan_together(policies: list):
-    """One batched model call per window length for every policy that must replan.
-
-    Each trial draws its noise from its own generator, so a trial plans exactly as it would
-    alone, whichever trials share its call.
-    """
-    groups = {}
-    for policy in policies:
-        block, ctx = policy.context()
-        groups.setdefault(block, []).append((policy, ctx))
-    for block, members in groups.items():
-        first = members[0][0]
-        model = first.model
-        ctx = {k: torch.cat([c[k] for _, c in members]) for k in members[0][1]}
-        noise = [model.draw_sample_noise(1, p.generator) for p, _ in members]
-        noise = {k: first.noise_scale * torch.cat([n[k] for n in noise]) for k in noise[0]}
-        out = model.sample(ctx, block, steps=first.steps, use_cache=first.use_cache, noise=noise)
-        for row, (policy, c) in enumerate(members):
-            policy.take(out, row, c)
-
-
-def check_trained_on(ckpt: dict, path: str, task: str):
-    """A checkpoint evaluated on a task it was not trained on fails before any trial runs."""
-    tasks = ckpt.get("tasks", [])
-    if task not in tasks:
-        raise ValueError(f"checkpoint {path} was trained on {tasks}, not on {task!r}: pass "
-                         f"--task one of {tasks}, or a --ckpt trained on {task!r} "
-                         f"(python train.py --tiny --tasks {task})")
-
-
-def contact_record(t: int, info: dict, prev_obs: dict, obs: dict, phi_pred=None,
-                   bias=None) -> dict:
-    """One control step for plots.contact_timeline; phi_obs is Phi of the last two frames."""
-    return {"t": t, "normal_force": info["normal_force"], "slip": info["slip"],
-            "phi_obs": phi(unit(prev_obs["tactile"]), unit(obs["tactile"])).numpy(),
-            "phi_pred": phi_pred, "bias": bias}
-
-
-def ending(env, action: np.ndarray) -> dict:
-    """How a trial ended, which its success hides: the hidden answer, the peak pad force, the
-    last grip command, and where the TCP and the held object are (a box held over the right bin
-    and never let go; one grip for every mass)."""
-    return {**env.hidden(), "peak_force_n": round(float(env.peak_force), 2),
-            "last_grip": round(float(action[6]), 2), "tcp": np.round(env.tcp(), 3).tolist(),
-            "obj": np.round(env.data.body(env.task.held_body).xpos, 3).tolist()}
-
-
-def random_policy(seed: int):
-    rng = np.random.default_rng(seed)
-    return lambda obs: rng.uniform(-1, 1, 7).astype(np.float32)
-
-
-def tile(obs: dict, predicted, step: int, scale: int = 4) -> np.ndarray:
-    """One video frame: real RGB and touch on top, the model's predicted ones below."""
-    import cv2
-
-    def up(img):
-        return cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-
-    real = np.concatenate([up(obs["rgb"]), up(obs["tactile"])], axis=1)
-    rows = [real]
-    if predicted is not None:
-        pred = [p[min(step, len(p) - 1)] if p is not None else np.zeros_like(r)
-                for p, r in zip(predicted, (obs["rgb"], obs["tactile"]))]
-        rows.append(np.concatenate([up(pred[0]), up(pred[1])], axis=1))
-    frame = np.concatenate(rows, axis=0)
-    for i, label in enumerate(["real: rgb | touch", "predicted: rgb | touch"][: len(rows)]):
-        cv2.putText(frame, label, (4, 12 + i * real.shape[0]), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
-                    (255, 255, 255), 1, cv2.LINE_AA)
-    return cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)
-
-
 class StepPolicy:
     """An expert or random policy behind the face the lockstep loop uses (observe, act)."""
 
@@ -267,11 +315,54 @@ class StepPolicy:
         return self.action
 
 
+def random_policy(seed: int):
+    rng = np.random.default_rng(seed)
+    return lambda obs: rng.uniform(-1, 1, 7).astype(np.float32)
+
+
+@dataclass
+class Trials:
+    """What every trial of one evaluation shares; the worker processes are sent it."""
+
+    task: str
+    policy: str  # "model", or a reference policy: "expert", "blind" or "random"
+    dim: bool  # dim light and camera noise
+    model: object  # the TactileWAM of policy "model"
+    execute: int | None
+    steps: int | None
+    film: bool  # record trial 0 for its video and contact timeline
+    size: tuple  # camera and touch pixels (H, W)
+    seed_base: int
+    noise_scale: float
+    touch: str  # one of TOUCH_INPUTS
+
+    def policy_for(self, env, i: int, donor=None):
+        """Trial i's policy, reset for its seed, after `env` was reset for it; `donor` is the
+        env whose first touch touch="swapped" shows."""
+        seed = self.seed_base + i
+        if self.policy == "random":
+            return StepPolicy(random_policy(seed))
+        if self.policy != "model":
+            import envs
+
+            return StepPolicy(envs.expert_policy(env, blind=self.policy == "blind"))
+        act = WAMPolicy(self.model, env.instruction, self.execute, self.steps,
+                        noise_scale=self.noise_scale, touch=self.touch)
+        other = (donor.reset(seed=seed + SWAP_SEED_SHIFT)[0]["tactile"]
+                 if self.touch == "swapped" else None)
+        act.reset(seed, other)
+        act.decode = self.film and i == 0
+        return act
+
+# ----------------------------------------------------------------------------- trials
+
+
 def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execute=None,
-               steps=None, video_path=None, size=(32, 64), seed_base=EVAL_SEED_BASE,
+               steps=None, video_path=None, size=REFERENCE_SIZE, seed_base=EVAL_SEED_BASE,
                parallel: int = 50, noise_scale: float = 1.0, workers: int = 1,
                touch: str = "observed") -> list:
-    """Run `trials` episodes on seeds seed_base + i; returns per-trial outcome dicts.
+    """Run `trials` episodes on seeds seed_base + i; returns per-trial outcome dicts. With a
+    `video_path`, trial 0 is filmed (`write_film`).
 
     `parallel` environments run in lockstep; at each control step every model trial that must
     replan joins one batched model call. A finished trial's environment takes the next seed.
@@ -284,23 +375,106 @@ def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execu
     of one torch thread each, which share `parallel` between them: the envs step on every core
     while the model plans, and the outcomes stay those of one process (tested).
     """
-    args = (task, policy, dim, model, execute, steps, video_path, size, seed_base, noise_scale,
-            touch)
+    spec = Trials(task, policy, dim, model, execute, steps, video_path is not None, size,
+                  seed_base, noise_scale, touch)
     workers = max(1, min(workers, trials))
     with tqdm(total=trials, desc=f"eval {task} {policy}", leave=False) as bar:
         if workers == 1:
-            results, records = lockstep(list(range(trials)), parallel, *args, done=bar.update)
+            results, records, frames = lockstep(spec, list(range(trials)), parallel,
+                                                done=bar.update)
         else:
-            results, records = in_processes(workers, trials, parallel, args, bar)
+            results, records, frames = in_processes(spec, workers, trials, parallel, bar)
     if records:
-        import plots
-
-        plots.contact_timeline(records, video_path.replace(".mp4", "-contact.png"),
-                               f"{task}: {policy}, seed {seed_base}")
+        write_film(frames, records, video_path, f"{task}: {policy}, seed {seed_base}")
     return [results[i] for i in range(trials)]
 
 
-def in_processes(workers: int, trials: int, parallel: int, args: tuple, bar,
+def ending(env, action: np.ndarray) -> dict:
+    """How a trial ended, which its success hides: the hidden answer, the peak pad force, the
+    last grip command, and where the TCP and the held object are (a box held over the right bin
+    and never let go; one grip for every mass)."""
+    return {**env.hidden(), "peak_force_n": round(float(env.peak_force), 2),
+            "last_grip": round(float(action[6]), 2), "tcp": np.round(env.tcp(), 3).tolist(),
+            "obj": np.round(env.data.body(env.task.held_body).xpos, 3).tolist()}
+
+
+def contact_record(t: int, info: dict, prev_obs: dict, obs: dict, phi_pred=None,
+                   bias=None) -> dict:
+    """One control step for plots.contact_timeline; phi_obs is Phi of the last two frames."""
+    return {"t": t, "normal_force": info["normal_force"], "slip": info["slip"],
+            "phi_obs": phi(unit(prev_obs["tactile"]), unit(obs["tactile"])).numpy(),
+            "phi_pred": phi_pred, "bias": bias}
+
+# ----------------------------------------------------------------------------- video
+
+
+def write_film(frames: list, records: list, video_path: str, title: str):
+    """The filmed trial: the MP4 of every step (`tile`), its frame of peak summed pad force
+    (where touch matters most) as `-frame.png`, and its contact timeline as `-contact.png`.
+
+    frames: per step before its action, (real rgb, real touch, predicted or None), each image
+    (H, W, 3) uint8; records: contact_record per step t = 0..T (frames cover t < T).
+    """
+    import cv2
+
+    import envs
+
+    tiles = [tile(*frame) for frame in frames]
+    writer = cv2.VideoWriter(video_path, cv2.VideoWriter_fourcc(*"mp4v"), envs.CONTROL_HZ,
+                             tiles[0].shape[1::-1])
+    for frame in tiles:
+        writer.write(frame)
+    writer.release()
+    peak = int(np.argmax([np.sum(r["normal_force"]) for r in records[: len(tiles)]]))
+    cv2.imwrite(video_path.replace(".mp4", "-frame.png"), tiles[peak])
+    plots.contact_timeline(records, video_path.replace(".mp4", "-contact.png"), title)
+
+
+def tile(rgb: np.ndarray, tactile: np.ndarray, predicted: tuple | None,
+         scale: int = 4) -> np.ndarray:
+    """One BGR video frame: real RGB and touch on top, the model's predicted ones below (black
+    where a stream is not predicted)."""
+    import cv2
+
+    def up(img):
+        return cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+
+    real = np.concatenate([up(rgb), up(tactile)], axis=1)
+    rows = [real]
+    if predicted is not None:
+        pred = [np.zeros_like(r) if p is None else p for p, r in zip(predicted, (rgb, tactile))]
+        rows.append(np.concatenate([up(pred[0]), up(pred[1])], axis=1))
+    frame = np.concatenate(rows, axis=0)
+    for i, label in enumerate(["real: rgb | touch", "predicted: rgb | touch"][: len(rows)]):
+        cv2.putText(frame, label, (4, 12 + i * real.shape[0]), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+                    (255, 255, 255), 1, cv2.LINE_AA)
+    return cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)
+
+# ----------------------------------------------------------------------------- parallel trials
+
+
+def plan_together(policies: list):
+    """One batched model call per window length for every policy that must replan.
+
+    Each trial draws its noise from its own generator, so a trial plans exactly as it would
+    alone, whichever trials share its call.
+    """
+    groups = {}
+    for policy in policies:
+        block, ctx = policy.context()
+        groups.setdefault(block, []).append((policy, ctx))
+    for block, members in groups.items():
+        first = members[0][0]
+        model = first.model
+        ctx = {k: torch.cat([c[k] for _, c in members]) for k in members[0][1]}
+        noise = [model.draw_noise(1, p.generator, blocks=1) for p, _ in members]
+        noise = {k: first.noise_scale * torch.cat([n[k] for n in noise]) for k in noise[0]}
+        out = model.sample(ctx, block, steps=first.steps, use_cache=first.use_cache, noise=noise)
+        for row, (policy, c) in enumerate(members):
+            policy.take(out, row, c)
+
+
+def in_processes(spec: Trials, workers: int, trials: int, parallel: int, bar,
                  stall_s: float = 600) -> tuple:
     """`lockstep` over shards of the trials in `workers` processes (each keeps at least one
     env). They are forked, unless this process already holds GL (a context's threads do not
@@ -317,9 +491,9 @@ def in_processes(workers: int, trials: int, parallel: int, args: tuple, bar,
     messages = ctx.Queue()
     share = -(-parallel // workers)
     procs = [ctx.Process(target=shard, daemon=True,
-                         args=(messages, w, list(range(w, trials, workers)), share, args))
+                         args=(messages, w, spec, list(range(w, trials, workers)), share))
              for w in range(workers)]
-    results, records, reported, heard = {}, [], set(), time.monotonic()
+    results, records, frames, reported, heard = {}, [], [], set(), time.monotonic()
     try:
         for proc in procs:
             proc.start()
@@ -341,7 +515,8 @@ def in_processes(workers: int, trials: int, parallel: int, args: tuple, bar,
                 bar.update()
             else:
                 results.update(payload[0])
-                records += payload[1]
+                records += payload[1]  # only the worker of trial 0 films
+                frames += payload[2]
                 reported.add(w)
     finally:
         for proc in procs:
@@ -350,17 +525,17 @@ def in_processes(workers: int, trials: int, parallel: int, args: tuple, bar,
             if proc.is_alive() and len(reported) < workers:
                 proc.terminate()
             proc.join()
-    return results, records
+    return results, records, frames
 
 
-def shard(messages, w: int, indices: list, parallel: int, args: tuple):
+def shard(messages, w: int, spec: Trials, indices: list, parallel: int):
     """Worker `w`: its trials in lockstep on one thread, reported through `messages`."""
     import cv2
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     try:
-        out = lockstep(indices, parallel, *args, done=lambda: messages.put(("done", w, None)))
+        out = lockstep(spec, indices, parallel, done=lambda: messages.put(("done", w, None)))
     except BaseException:
         import traceback
 
@@ -369,36 +544,25 @@ def shard(messages, w: int, indices: list, parallel: int, args: tuple):
     messages.put(("result", w, out))
 
 
-def lockstep(indices: list, parallel: int, task, policy, dim, model, execute, steps, video_path,
-             size, seed_base, noise_scale, touch, done) -> tuple:
+def lockstep(spec: Trials, indices: list, parallel: int, done) -> tuple:
     """The trials `indices` in `parallel` envs stepped side by side (see run_trials): returns
-    ({i: outcome}, the contact records of trial 0 when it is among them and filmed)."""
-    import cv2
+    ({i: outcome}, contact records, frames), the last two of trial 0 when it is among them and
+    `spec.film` (see write_film), else empty."""
+    from tasks import make
 
-    import envs
-
-    slots = [envs.make(task, dim=dim, rgb_size=size, tactile_size=size)
+    size = spec.size
+    slots = [make(spec.task, dim=spec.dim, rgb_size=size, tactile_size=size)
              for _ in range(max(1, min(parallel, len(indices))))]
-    instruction = slots[0].instruction
-    donor = envs.make(task, rgb_size=size, tactile_size=size) if touch == "swapped" else None
-    results, writer, records = {}, None, []
+    donor = (make(spec.task, rgb_size=size, tactile_size=size)
+             if spec.touch == "swapped" else None)
+    results, records, frames = {}, [], []
     queue, active = list(indices), []
 
     def start(env):
         i = queue.pop(0)
-        obs, info = env.reset(seed=seed_base + i)
-        if policy == "model":
-            act = WAMPolicy(model, instruction, execute, steps, noise_scale=noise_scale,
-                            touch=touch)
-            other = (donor.reset(seed=seed_base + SWAP_SEED_SHIFT + i)[0]["tactile"]
-                     if touch == "swapped" else None)
-            act.reset(seed_base + i, other)
-            act.decode = video_path is not None and i == 0
-        else:
-            fn = (envs.expert_policy(env, blind=policy == "blind") if policy != "random"
-                  else random_policy(seed_base + i))
-            act = StepPolicy(fn)
-        if i == 0 and video_path:
+        obs, info = env.reset(seed=spec.seed_base + i)
+        act = spec.policy_for(env, i, donor)
+        if i == 0 and spec.film:
             records.append(contact_record(0, info, obs, obs))
         return {"i": i, "env": env, "policy": act, "obs": obs, "t": 0}
 
@@ -412,125 +576,28 @@ def lockstep(indices: list, parallel: int, task, policy, dim, model, execute, st
         for trial in list(active):
             act, obs = trial["policy"], trial["obs"]
             wam = act if isinstance(act, WAMPolicy) else None
-            if trial["i"] == 0 and video_path:
-                since = len(wam.obs) - 1 - wam.planned_at if wam else 0
-                frame = tile(obs, wam.predicted if wam else None, since)
-                if writer is None:
-                    writer = cv2.VideoWriter(video_path, cv2.VideoWriter_fourcc(*"mp4v"),
-                                             envs.CONTROL_HZ, frame.shape[1::-1])
-                writer.write(frame)
+            filmed = trial["i"] == 0 and spec.film
+            if filmed:
+                predicted, phi_pred = wam.prediction() if wam else (None, None)
+                frames.append((obs["rgb"].copy(), obs["tactile"].copy(), predicted))
             action = act.act()
             obs, _, terminated, truncated, info = trial["env"].step(action)
             trial["t"] += 1
-            if trial["i"] == 0 and video_path:
-                phi_pred = wam.phi_pred[since] if wam and wam.phi_pred is not None else None
+            if filmed:
                 records.append(contact_record(trial["t"], info, trial["obs"], obs, phi_pred,
                                               wam.bias if wam else None))
             trial["obs"] = obs
             if terminated or truncated:
-                results[trial["i"]] = {"seed": seed_base + trial["i"],
+                results[trial["i"]] = {"seed": spec.seed_base + trial["i"],
                                        "success": bool(info["success"]), "steps": trial["t"],
                                        **ending(trial["env"], action)}
                 done()
                 active.remove(trial)
                 if queue:
                     active.append(start(trial["env"]))
-    if writer is not None:
-        writer.release()
     for env in slots + [donor] * (donor is not None):
         env.close()
-    return results, records
-
-
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--task", default="peg")
-    p.add_argument("--policy", default="model", choices=["model", "expert", "blind", "random"],
-                   help="blind: the expert with nominal values for what only touch reveals")
-    p.add_argument("--ckpt", help="default: the newest runs/*/ckpt.pt trained on --task")
-    p.add_argument("--trials", type=int, default=50)
-    p.add_argument("--dim", action="store_true", help="dim light and camera noise")
-    p.add_argument("--execute", type=int,
-                   help="actions executed per chunk before replanning (default: the preset's)")
-    p.add_argument("--steps", type=int, help="Euler steps per block (default: the preset's)")
-    p.add_argument("--noise-scale", type=float, default=1.0,
-                   help="times the sampler's initial noise (0: deterministic); 1 won on the "
-                        "validation seeds (README)")
-    p.add_argument("--weights", default="raw", choices=["raw", "ema"],
-                   help="raw weights or their EMA; raw won on the validation seeds (README)")
-    p.add_argument("--out", help="JSON path (default: beside the checkpoint, or runs/)")
-    p.add_argument("--no-video", action="store_true")
-    p.add_argument("--parallel", type=int, default=50,
-                   help="environments run in lockstep, one batched model call per step, "
-                        "shared by the workers (at least one each); every trial's outcome is "
-                        "the same at any value")
-    p.add_argument("--workers", type=int, default=len(os.sched_getaffinity(0)),
-                   help="processes of one thread each, the trials dealt out between them "
-                        "(default: one per core); outcomes are the same at any value")
-    p.add_argument("--touch", default="observed", choices=TOUCH_INPUTS,
-                   help="what the model is shown as touch (a test-time ablation): frozen at "
-                        "the episode's first frame, another episode's first frame, or the "
-                        "resting gel")
-    p.add_argument("--validation", action="store_true",
-                   help=f"seeds {VALIDATION_SEED_BASE} + i instead of the evaluation seeds")
-    args = p.parse_args(argv)
-    import envs
-
-    if args.task not in envs.TASKS:
-        raise ValueError(f"--task {args.task!r} is unknown; valid tasks: "
-                         f"{', '.join(sorted(envs.TASKS))}")
-    if args.touch != "observed" and args.policy != "model":
-        raise ValueError(f"--touch {args.touch} ablates a model's input; --policy "
-                         f"{args.policy} reads the simulator, not touch images")
-    if args.workers < 1 or args.parallel < 1:
-        raise ValueError(f"--workers and --parallel must be >= 1, got {args.workers} and "
-                         f"{args.parallel}")
-    # Batched calls of a few trials are overhead-bound: a process per core beats threads.
-    torch.set_num_threads(1)
-
-    model, out_dir, size, name = None, RUN_DIR, (32, 64), args.policy
-    seed_base = VALIDATION_SEED_BASE if args.validation else EVAL_SEED_BASE
-    if args.policy == "model":
-        ckpt_path = args.ckpt or newest_checkpoint(args.task)
-        if ckpt_path is None or not os.path.exists(ckpt_path):
-            print(f"no checkpoint trained on {args.task!r} under {RUN_DIR}/: run\n"
-                  f"    python train.py --tiny --tasks {args.task}\n"
-                  f"or pass --ckpt PATH (or --policy expert|blind|random)", file=sys.stderr)
-            return 1
-        ckpt = load_checkpoint(ckpt_path)
-        check_trained_on(ckpt, ckpt_path, args.task)
-        model = model_from_checkpoint(ckpt, args.weights)
-        overlap = set(ckpt.get("train_seeds", [])) & {seed_base + i for i in range(args.trials)}
-        if overlap:
-            raise ValueError(f"evaluation seeds {sorted(overlap)} were used for training")
-        out_dir, size = os.path.dirname(ckpt_path), model.cfg.image_size
-        name = f"{args.weights}"
-        print(f"checkpoint {ckpt_path} (step {ckpt['step']}, variant {model.cfg.variant}, "
-              f"{args.weights} weights)")
-    suffix = (f"{args.task}-{name}{'-dim' if args.dim else ''}"
-              f"{f'-x{args.execute}' if args.execute else ''}"
-              f"{f'-noise{args.noise_scale:g}' if args.noise_scale != 1 else ''}"
-              f"{f'-touch-{args.touch}' if args.touch != 'observed' else ''}"
-              f"{'-val' if args.validation else ''}")
-    video = None if args.no_video else os.path.join(out_dir, f"rollout-{suffix}.mp4")
-    os.makedirs(out_dir, exist_ok=True)
-    results = run_trials(args.task, args.policy, args.trials, args.dim, model, args.execute,
-                         args.steps, video, size, seed_base, args.parallel, args.noise_scale,
-                         args.workers, args.touch)
-    k, n = sum(r["success"] for r in results), len(results)
-    lo, hi = wilson(k, n)
-    line = f"{args.task}: {k}/{n} ({100 * k / n:.0f}%, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%)"
-    print(line)
-    out = args.out or os.path.join(out_dir, f"eval-{suffix}.json")
-    with open(out, "w") as f:
-        execute = (args.execute or model.cfg.execute) if model else None
-        json.dump({"task": args.task, "policy": args.policy, "dim": args.dim, "summary": line,
-                   "execute": execute, "validation": args.validation,
-                   "noise_scale": args.noise_scale, "touch": args.touch,
-                   "successes": k, "trials": n, "ckpt": args.ckpt, "results": results}, f,
-                  indent=1)
-    print(f"wrote {out}" + (f" and {video}" if video else ""))
-    return 0
+    return results, records, frames
 
 
 if __name__ == "__main__":

@@ -1,18 +1,36 @@
-"""Figures as PNGs: training losses, a rollout's contact timeline, success rates with intervals.
+"""Figures as PNGs: training losses, a rollout's contact timeline, success rates with their
+Wilson intervals (`wilson`, which eval.py and reproduce.py print too), the attention mask.
+
+    python plots.py mask [--preset tiny] [--variant full] [--out results/attention-mask-tiny.png]
 
 Each function draws on its own matplotlib Figure with the Agg canvas (no display, no pyplot
 state shared between calls), writes the PNG and returns the Figure, so callers and tests can
 read its axes.
 """
 
+import argparse
+import math
+import os
+
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import ListedColormap
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 from matplotlib.ticker import MaxNLocator
 
 LOSS_TERMS = ("loss", "video", "tactile", "action", "proxy")  # keys of train.py's log rows
 PAD_COLOURS = {"left": "tab:red", "right": "tab:blue"}
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple:
+    """95 % Wilson score interval of a success rate k / n."""
+    if n == 0:
+        return 0.0, 0.0
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def _figure(size_px: tuple, dpi: int, rows: int = 1) -> Figure:
@@ -102,8 +120,6 @@ def results_bars(rows: list, path: str, title: str = "") -> Figure:
 
     rows: [{"label": str, "successes": int, "trials": int, "group": str (optional)}].
     """
-    from eval import wilson
-
     rates = np.array([r["successes"] / r["trials"] for r in rows])
     bounds = np.array([wilson(r["successes"], r["trials"]) for r in rows]).reshape(-1, 2)
     groups = list(dict.fromkeys(r.get("group") for r in rows))
@@ -145,3 +161,91 @@ def misalignment_scatter(pixel, phi, force, tasks, path: str) -> Figure:
     axes[0].legend(markerscale=3, fontsize=8)
     fig.savefig(path)
     return fig
+
+
+def attention_cells(model) -> dict:
+    """What `attention_mask` draws of a TactileWAM's training sequence (`model.layout`).
+
+    allowed: (N, N) bool, True where query row q may read key column k (`model.allowed`);
+    biased: (N, N) bool, where the touch-aware bias b_c is added to the logits
+    (eq:biased_attention): the nonzero cells of attention.bias_matrix for b = 1, none where the
+    variant has no bias; block: (N,) each token's block; runs: [(label, slice)], the token
+    groups in sequence order, "clean" / "noisy" for a group that has both copies.
+    """
+    import torch
+
+    import attention as attn
+
+    layout = model.layout
+    allowed = model.allowed.cpu().numpy()
+    biased = np.zeros_like(allowed)
+    if model.cfg.parts.touch_bias:
+        biased = (attn.bias_matrix(layout, torch.ones(1, model.cfg.blocks))[0] != 0).numpy()
+    clean = {g for g, c, _ in layout.runs if c}
+    both = clean & {g for g, c, _ in layout.runs if not c}
+    runs = [(("clean " if c else "noisy ") * (g in both) + attn.GROUP_NAMES[g], s)
+            for g, c, s in layout.runs]
+    return {"allowed": allowed, "biased": biased, "block": layout.block.numpy(), "runs": runs}
+
+
+def attention_mask(cells: dict, path: str, title: str = "", size_px=(760, 760),
+                   dpi: int = 100) -> Figure:
+    """The allowed-matrix of `attention_cells`, query rows against key columns: cells that may
+    be read grey, those the touch bias is also added to orange; solid lines between token
+    groups, dotted ones between blocks inside a group; each group labelled with its blocks."""
+    allowed, biased, block = cells["allowed"], cells["biased"], cells["block"]
+    fig = _figure(size_px, dpi)
+    ax = fig.axes[0]
+    colours = ("white", "0.55", "tab:orange")  # masked, may read, may read with the bias
+    ax.imshow(np.where(biased, 2, allowed.astype(int)), cmap=ListedColormap(colours), vmin=0,
+              vmax=2, interpolation="nearest")
+    starts = {s.start for _, s in cells["runs"]}
+    for i in range(1, len(block)):
+        if i in starts or block[i] != block[i - 1]:
+            style = dict(color="k", lw=1.2) if i in starts else dict(color="0.3", lw=0.6, ls=":")
+            ax.axhline(i - 0.5, **style)
+            ax.axvline(i - 0.5, **style)
+    centres, labels = [], []
+    for label, s in cells["runs"]:
+        first, last = block[s.start], block[s.stop - 1]
+        blocks = f"block {first}" if first == last else f"blocks {first}-{last}"
+        centres.append((s.start + s.stop - 1) / 2)
+        labels.append(f"{label}, {blocks} ({s.stop - s.start})")
+    ax.set_yticks(centres, labels, fontsize=8)
+    ax.set_xticks(centres, labels, fontsize=8, rotation=90)
+    ax.set_ylabel("query (tokens per group)")
+    ax.set_xlabel("key (tokens per group)")
+    fig.legend(handles=[Patch(facecolor=c, edgecolor="0.3", label=label) for c, label in
+                        zip(colours, ("masked", "may read", "may read, touch bias b_c added"))],
+               loc="outside lower center", ncols=3, fontsize=8)
+    ax.set_title(title)
+    fig.savefig(path)
+    return fig
+
+
+def main(argv=None) -> str:
+    p = argparse.ArgumentParser(description="Figures drawn from the code alone, no run needed.")
+    figures = p.add_subparsers(dest="figure", required=True)
+    mask = figures.add_parser("mask", help="a preset's attention mask: token groups labelled, "
+                              "the cells of the touch-aware bias marked")
+    mask.add_argument("--preset", default="tiny")
+    mask.add_argument("--variant", default="full")
+    mask.add_argument("--out", help="default: results/attention-mask-<preset>[-<variant>].png")
+    args = p.parse_args(argv)
+    import torch
+
+    from tactile_wam import Config, TactileWAM
+
+    with torch.device("meta"):  # the weights stay unallocated; the mask and layout are real
+        model = TactileWAM(Config.preset(args.preset, variant=args.variant))
+    variant = "" if args.variant == "full" else f"-{args.variant}"
+    out = args.out or os.path.join("results", f"attention-mask-{args.preset}{variant}.png")
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    attention_mask(attention_cells(model), out, f"attention mask: {args.preset} preset, variant "
+                   f"{args.variant}, {len(model.layout)} tokens")
+    print(f"wrote {out}")
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -25,8 +25,7 @@ def _ddx(img: torch.Tensor) -> torch.Tensor:
 
 
 def _ddy(img: torch.Tensor) -> torch.Tensor:
-    padded = F.pad(img, (0, 0, 1, 1))
-    return 0.5 * (padded[..., 2:, :] - padded[..., :-2, :])
+    return _ddx(img.transpose(-1, -2)).transpose(-1, -2)
 
 
 def _phi_sensor(prev: torch.Tensor, cur: torch.Tensor, eps: float) -> torch.Tensor:

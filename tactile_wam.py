@@ -7,7 +7,7 @@ data; x_s = (1 - s) x0 + s eps and the model predicts the velocity v = eps - x0 
 import math
 from collections import defaultdict
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
@@ -85,30 +85,24 @@ class Config:
 
     def __post_init__(self):
         self.image_size, self.tactile_size = tuple(self.image_size), tuple(self.tactile_size)
-        f = 2 * self.spatial_factor
-        checks = {  # message: holds
-            f"unknown {self.variant=}; valid: {sorted(VARIANTS)}": self.variant in VARIANTS,
-            f"dim must split into even heads, got {self.dim=} {self.heads=}":
-                self.dim % self.heads == 0 and (self.dim // self.heads) % 2 == 0,
-            f"spatial_factor must be a power of two, got {self.spatial_factor=}":
-                self.spatial_factor & (self.spatial_factor - 1) == 0,
-            f"image_size must be divisible by {f}, got {self.image_size}":
-                all(s % f == 0 for s in self.image_size),
-            f"tactile_size must be divisible by {f}, got {self.tactile_size}":
-                all(s % f == 0 for s in self.tactile_size),
-            f"need at least one block and latent, got {self.blocks=} {self.latents_per_block=}":
-                min(self.blocks, self.latents_per_block) >= 1,
-            # else the actions of a block drift against its frames
-            f"actions_per_block must be a positive multiple of frames_per_block "
-            f"({self.frames_per_block}), got {self.actions_per_block=}":
-                self.actions_per_block >= 1 and self.actions_per_block % self.frames_per_block == 0,
-            f"execute must be in 1..{self.actions_per_block}, got {self.execute=}":
-                1 <= self.execute <= self.actions_per_block,
-            f"attention must be 'sdpa' or 'flex', got {self.attention=}":
-                self.attention in ("sdpa", "flex")}
-        for message, holds in checks.items():
-            if not holds:
-                raise ValueError(message)
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown {self.variant=}; valid: {sorted(VARIANTS)}")
+        if self.dim % self.heads or (self.dim // self.heads) % 2:
+            raise ValueError(f"dim must split into even heads, got {self.dim=} {self.heads=}")
+        if self.spatial_factor & (self.spatial_factor - 1):
+            raise ValueError(f"spatial_factor must be a power of two, got {self.spatial_factor=}")
+        for name, size in (("image_size", self.image_size), ("tactile_size", self.tactile_size)):
+            if any(s % (2 * self.spatial_factor) for s in size):
+                raise ValueError(f"{name} must be divisible by 2 * spatial_factor, got {size}")
+        if min(self.blocks, self.latents_per_block, self.actions_per_block) < 1:
+            raise ValueError(f"need at least one block, latent and action: {self.blocks=}")
+        if self.actions_per_block % self.frames_per_block:  # else actions drift from frames
+            raise ValueError(f"actions_per_block must be a multiple of frames_per_block "
+                             f"({self.frames_per_block}), got {self.actions_per_block=}")
+        if not 1 <= self.execute <= self.actions_per_block:
+            raise ValueError(f"execute must be in 1..{self.actions_per_block}, got {self.execute=}")
+        if self.attention not in ("sdpa", "flex"):
+            raise ValueError(f"attention must be 'sdpa' or 'flex', got {self.attention=}")
 
     @classmethod
     def preset(cls, name: str, variant: str = "full", **overrides) -> "Config":
@@ -139,9 +133,6 @@ class Config:
     def latent_hw(self, size: tuple) -> tuple:
         return size[0] // self.spatial_factor, size[1] // self.spatial_factor
 
-    def to_dict(self) -> dict:
-        return asdict(self)
-
 
 PRESETS = {
     # 30 x 3072 Wan2.2-TI2V-5B backbone: 4,999,787,712 parameters, about 5.04 B with our
@@ -156,15 +147,6 @@ PRESETS = {
 }
 
 # ----------------------------------------------------------------------------- inputs
-
-
-def tokenize(texts: list, length: int) -> torch.Tensor:
-    """Instructions -> (B, length) int64 UTF-8 bytes, 0-padded; the text stand-in's tokens."""
-    out = torch.zeros(len(texts), length, dtype=torch.int64)
-    for i, text in enumerate(texts):
-        codes = list(text.encode("utf-8"))[:length]
-        out[i, : len(codes)] = torch.tensor(codes, dtype=torch.int64)
-    return out
 
 
 def normalize(x: torch.Tensor, q01: torch.Tensor, q99: torch.Tensor) -> torch.Tensor:
@@ -243,21 +225,13 @@ class CausalVAE(nn.Module):
         h = h.view(b, w, t // 4, 4, hh, ww).transpose(2, 3).reshape(b, 4 * w, t // 4, hh, ww)
         return self.to_latent(h)
 
-    def _frames(self, z: torch.Tensor) -> torch.Tensor:
-        """(B, z, k, h, w) -> (B, width, 4k, h, w): each latent frame back to its 4 frames."""
-        h = self.from_latent(z)
-        b, _, n, hh, ww = h.shape
-        h = h.view(b, 4, self.width, n, hh, ww).permute(0, 2, 3, 1, 4, 5)
-        return h.reshape(b, self.width, 4 * n, hh, ww)
-
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """(B, z, 1 + k, h, w) -> (B, 3, 1 + 4k, H, W), roughly in [-1, 1]."""
-        return self.decoder(self._frames(z)[:, :, 3:])  # drop the repeated first frame
-
-    def loss(self, x: torch.Tensor) -> torch.Tensor:
-        """Reconstruction loss used to pretrain the stand-in: MSE + L1 on [-1, 1] frames."""
-        rec = self.decode(self.encode(x))
-        return F.mse_loss(rec, x) + F.l1_loss(rec, x)
+        h = self.from_latent(z)
+        b, _, n, hh, ww = h.shape  # each latent frame back to its 4 frames
+        h = h.view(b, 4, self.width, n, hh, ww).permute(0, 2, 3, 1, 4, 5)
+        h = h.reshape(b, self.width, 4 * n, hh, ww)
+        return self.decoder(h[:, :, 3:])  # drop the repeated first frame
 
     def freeze(self) -> "CausalVAE":
         """Eval mode, no gradient into the weights (inputs still get theirs); channels-last
@@ -363,14 +337,6 @@ def sinusoidal(t: torch.Tensor, dim: int) -> torch.Tensor:
     return torch.cat([torch.cos(angles), torch.sin(angles)], dim=-1).float()
 
 
-def rope_frequencies(head_dim: int) -> tuple:
-    """Wan's 3-D split of the rotary channels (t, h, w) and the 1-D set over all channels."""
-    def freqs(d):
-        return 1.0 / torch.pow(10000, torch.arange(0, d, 2, dtype=torch.float64) / d)
-    d_hw = 2 * (head_dim // 6)
-    return (freqs(head_dim - 2 * d_hw), freqs(d_hw), freqs(d_hw)), freqs(head_dim)
-
-
 def rope_angles(layout: attn.TokenLayout, cfg: Config) -> torch.Tensor:
     """(N, head_dim / 2) rotation angles: 3-D RoPE for video, 1-D RoPE for everything else.
 
@@ -379,7 +345,12 @@ def rope_angles(layout: attn.TokenLayout, cfg: Config) -> torch.Tensor:
     each block's touch, actions and state sit together: a tactile token at frame * P + patch,
     the actions of a block spread over its frames, a block's state at its anchor frame.
     """
-    (f_t, f_h, f_w), f_1d = rope_frequencies(cfg.dim // cfg.heads)
+    def freqs(d):
+        return 1.0 / torch.pow(10000, torch.arange(0, d, 2, dtype=torch.float64) / d)
+
+    head_dim = cfg.dim // cfg.heads  # Wan's split of the rotary channels over (t, h, w)
+    d_hw = 2 * (head_dim // 6)
+    f_t, f_h, f_w, f_1d = freqs(head_dim - 2 * d_hw), freqs(d_hw), freqs(d_hw), freqs(head_dim)
     g, frame, patch = layout.group, layout.frame.double(), layout.patch.double()
     grid_w = cfg.latent_hw(cfg.image_size)[1] // 2
     th, tw = cfg.latent_hw(cfg.tactile_size)
@@ -420,7 +391,7 @@ GEMM_MIN_ROWS = 16  # below this many rows the CPU's GEMM takes kernels that rou
 class Linear(nn.Linear):
     """nn.Linear whose rows come out the same however many come with them: below 16 rows the
     CPU's GEMM rounds otherwise, so one trial's few action rows are padded with zeros to give
-    what they give inside a batched evaluation call."""
+    what they give inside a batched evaluation call (with without_onednn)."""
 
     def forward(self, x):
         rows = math.prod(x.shape[:-1])
@@ -432,11 +403,9 @@ class Linear(nn.Linear):
 
 @contextmanager
 def without_onednn():
-    """CPU convolutions through ATen's own kernels, which compute each sample on its own;
-    oneDNN's pick their blocking by batch size, so a batched evaluation call would round
-    otherwise than a trial alone. Training keeps oneDNN (its batch size never changes)."""
-    was = torch.backends.mkldnn.enabled
-    torch.backends.mkldnn.enabled = False
+    """CPU convolutions through ATen's kernels, which compute each sample on its own; oneDNN's
+    block by batch size, so a batched evaluation call would round otherwise than one trial."""
+    was, torch.backends.mkldnn.enabled = torch.backends.mkldnn.enabled, False
     try:
         yield
     finally:
@@ -447,24 +416,13 @@ def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch
     return x * (1 + scale) + shift
 
 
-class RMSNorm(nn.Module):
-    def __init__(self, dim: int, eps: float):
-        super().__init__()
-        self.weight = nn.Parameter(torch.ones(dim))
-        self.eps = eps
-
-    def forward(self, x):
-        return x * torch.rsqrt(x.float().pow(2).mean(-1, keepdim=True) + self.eps).to(x.dtype) \
-            * self.weight
-
-
 class Attention(nn.Module):
     """Multi-head attention with q/k RMSNorm over the whole width (Wan); self or cross."""
 
     def __init__(self, dim: int, heads: int, eps: float):
         super().__init__()
         self.q, self.k, self.v, self.o = (Linear(dim, dim) for _ in range(4))
-        self.norm_q, self.norm_k = RMSNorm(dim, eps), RMSNorm(dim, eps)
+        self.norm_q, self.norm_k = nn.RMSNorm(dim, eps), nn.RMSNorm(dim, eps)
         self.heads = heads
 
     def split(self, x):
@@ -528,9 +486,9 @@ class Head(nn.Module):
         self.head = Linear(dim, out)
         self.modulation = nn.Parameter(torch.zeros(1, 2, dim))
 
-    def features(self, x, e0):
+    def forward(self, x, e0):
         shift, scale = (self.modulation[:, None] + e0[:, :, None]).unbind(2)
-        return modulate(self.norm(x), shift, scale)
+        return self.head(modulate(self.norm(x), shift, scale))
 
 
 # ----------------------------------------------------------------------------- the model
@@ -608,8 +566,7 @@ class TactileWAM(nn.Module):
         return self.action_q01.device
 
     def sequence(self, now: int | None = None) -> tuple:
-        """The layout, allowed-matrix (N, N) and RoPE (2, N, d / 2) of training, or of sampling
-        block `now` (attention.token_layout)."""
+        """Layout, allowed-matrix and RoPE (2, N, d / 2) of training, or of sampling block `now`."""
         cfg = self.cfg
         layout = attn.token_layout(cfg.blocks, cfg.latents_per_block, math.prod(self.video_grid),
                                    math.prod(self.tactile_grid), cfg.actions_per_block,
@@ -626,8 +583,8 @@ class TactileWAM(nn.Module):
         return self.action_time(x)
 
     def embed_tokens(self, layout: attn.TokenLayout, inputs: dict, t: torch.Tensor):
-        """The tokens (B, N, D) of `layout` from inputs named by INPUT_KEYS: latents
-        (B, z, F, h, w), actions (B, K, D_a), states (B, C', D_a); t: (B, N) noise levels."""
+        """The tokens (B, N, D) of `layout` from latents, actions and states named by INPUT_KEYS;
+        t: (B, N) noise levels."""
         def touch(lat):  # 2x2 patches of 4 z values, a linear layer, the modality embedding
             return self.tactile_embedding(patchify(lat)) + self.tactile_modality
 
@@ -639,8 +596,8 @@ class TactileWAM(nn.Module):
                           for g, clean, span in layout.runs], dim=1)
 
     def run_blocks(self, x, t, text, rope, mask, caches=None):
-        """x: (B, N, D), t: (B, N) levels in [0, 1000); text: text_context() (B, L, D) or its
-        per-layer text_keys_values(). Returns the output, e0 (B, N, D) and each layer's (k, v)."""
+        """x: (B, N, D), t: (B, N) levels; text: text_context() or text_keys_values().
+        Returns the output, e0 (B, N, D) and each layer's (k, v)."""
         e0 = self.time_embedding(sinusoidal(t, self.cfg.freq_dim))  # (B, N, D)
         e = self.time_projection(e0).unflatten(-1, (6, self.cfg.dim))  # (B, N, 6, D)
         kvs = []
@@ -660,8 +617,7 @@ class TactileWAM(nn.Module):
         layers on the block output (eq:appendix_action_head), as DreamZero's action decoder."""
         video = layout.span(attn.VIDEO, False)
         frames = (video.stop - video.start) // math.prod(self.video_grid)
-        out = {"video": unpatchify(self.head.head(self.head.features(x[:, video], e0[:, video])),
-                                   frames, self.video_grid)}
+        out = {"video": unpatchify(self.head(x[:, video], e0[:, video]), frames, self.video_grid)}
         if self.cfg.parts.tactile:
             touch = layout.span(attn.FUTURE_TACTILE, False)
             frames = (touch.stop - touch.start) // math.prod(self.tactile_grid)
@@ -687,8 +643,7 @@ class TactileWAM(nn.Module):
 
     @torch.no_grad()
     def encode(self, frames: torch.Tensor, size: tuple) -> tuple:
-        """eq:tactile_enc: uint8 (B, T, 3, H, W) -> (latents (B, z, 1 + (T - 1) / 4, h, w),
-        the unit frames)."""
+        """eq:tactile_enc: uint8 (B, T, 3, H, W) -> latents (B, z, 1 + (T - 1) / 4, h, w), unit."""
         unit = to_unit(frames.to(self.device), size)
         return self.vae.encode(vae_input(unit)), unit
 
@@ -702,15 +657,13 @@ class TactileWAM(nn.Module):
 
     @torch.no_grad()
     def touch_targets(self, tactile: torch.Tensor, tactile_prev: torch.Tensor) -> dict:
-        """What the loss reads from observed touch alone, uint8 (B, T, 3, Ht, Wt) and
-        (B, 3, Ht, Wt) -> F* `tactile_proxy` (B, C, 4 L, 6) and b_c `touch_bias` (B, C)."""
+        """From observed touch alone: F* `tactile_proxy` (B, C, 4 L, 6), b_c `touch_bias`."""
         unit, c = to_unit(tactile.to(self.device), self.cfg.tactile_size), self.cfg.blocks
         return {"tactile_proxy": proxy.transition_proxy(unit, c),
                 "touch_bias": self.block_bias(unit, tactile_prev, c)}
 
     def attention_mask(self, layout, mask, bias=None):
-        """The additive mask (1, 1, N, N) plus, where the variant has it, eq:biased_attention's
-        touch bias from b_c (B, C): (B, 1, N, N)."""
+        """The additive mask plus, in variants with it, eq:biased_attention's bias from b_c."""
         if bias is None or not self.cfg.parts.touch_bias:
             return mask
         return mask + attn.bias_matrix(layout, bias)[:, None]
@@ -722,10 +675,9 @@ class TactileWAM(nn.Module):
         return self.loss(batch, generator, noise)
 
     def draw_noise(self, batch_size: int, generator=None, blocks: int | None = None) -> dict:
-        """One loss call's draws (CPU): a level per block, then Gaussian noise of video, action
-        and touch; with `blocks`, the noise of that many sampled blocks alone. generator: one
-        for all, or train.noise_streams(), so variants with and without touch draw the same.
-        Drawn apart from loss() so data-parallel ranks can slice the global batch's draws."""
+        """A loss call's draws (CPU): a level per block, noise of video, action and touch (only
+        noise of `blocks` blocks for sampling). generator: one, or train.noise_streams(); drawn
+        apart from loss() so that data-parallel ranks can slice the global batch's draws."""
         cfg, c = self.cfg, blocks or self.cfg.blocks
         streams = generator if isinstance(generator, dict) else defaultdict(lambda: generator)
         lat = (batch_size, cfg.latent_channels, c * cfg.latents_per_block)
@@ -741,10 +693,8 @@ class TactileWAM(nn.Module):
         return noise
 
     def loss(self, batch: dict, generator=None, noise: dict | None = None) -> tuple:
-        """eq:total_loss on one batch: flow matching of video, action and touch, and the proxy
-        loss -> (loss, logs of each term). train.batch_spec lists the keys and shapes; video,
-        state, action, action_mask, text_tokens and for touch tactile, tactile_prev are needed.
-        noise: as from draw_noise()."""
+        """eq:total_loss on a batch (its keys and shapes: train.batch_spec) -> (loss, logs of each
+        term): flow matching of video, action and touch, and the proxy loss."""
         cfg, parts, dev = self.cfg, self.cfg.parts, self.device
         b, c, lpb = batch["video"].shape[0], cfg.blocks, cfg.latents_per_block
         noise = {k: v.to(dev) for k, v in (noise or self.draw_noise(b, generator)).items()}
@@ -752,8 +702,7 @@ class TactileWAM(nn.Module):
         sigma = self.schedule.sigmas[noise["level"]]  # (B, C)
         s_lat = sigma.repeat_interleave(lpb, dim=1)[:, None, :, None, None]  # (B, 1, C L, 1, 1)
         s_act = sigma.repeat_interleave(cfg.actions_per_block, dim=1)[..., None]  # (B, K, 1)
-        frame_valid = batch.get("frame_valid", torch.ones(b, cfg.frames, dtype=torch.bool))
-        frame_valid = frame_valid.to(dev)
+        frame_valid = batch.get("frame_valid", torch.ones(b, cfg.frames, dtype=torch.bool)).to(dev)
         # A future latent is valid when all 4 frames it encodes are: (B, C L, 1, 1, 1).
         latent_valid = frame_valid[:, 1:].unflatten(1, (c * lpb, 4)).all(-1)[..., None, None, None]
         zv, action, clean = self.latents(batch, "video"), batch["action"].to(dev), 1 + (c - 1) * lpb
@@ -801,9 +750,6 @@ class TactileWAM(nn.Module):
 
     # ------------------------------------------------------------------ inference
 
-    def draw_sample_noise(self, batch_size: int, generator=None) -> dict:
-        return self.draw_noise(batch_size, generator, blocks=1)  # one block's initial noise
-
     @torch.no_grad()
     @without_onednn()
     def sample(self, obs: dict, block: int = 1, steps: int | None = None, use_cache: bool = True,
@@ -812,9 +758,8 @@ class TactileWAM(nn.Module):
 
         obs: video, tactile uint8 (B, 1 + (block - 1) 4 L, 3, H, W) observed in this window,
         tactile_prev (B, 3, Ht, Wt), state (B, D_a) normalised, text_tokens (B, text_len).
-        The clean past is a prefix whose keys and values are computed once (use_cache=False
-        recomputes them, for checking). Returns latents video, tactile (B, z, L, h, w), actions
-        action_normalized and action (B, K, D_a), and the block's touch bias (B,)."""
+        Returns latents video, tactile (B, z, L, h, w), actions action_normalized and action
+        (B, K, D_a), and the block's touch bias (B,). use_cache=False recomputes the past."""
         cfg, parts, dev = self.cfg, self.cfg.parts, self.device
         if not 1 <= block <= cfg.blocks:
             raise ValueError(f"block must be in 1..{cfg.blocks}, got {block=}")
@@ -829,7 +774,7 @@ class TactileWAM(nn.Module):
         rope, n = rope.to(dev), int(layout.clean.sum())  # the first n tokens are the clean past
         zv, _ = self.encode(obs["video"], cfg.image_size)
         b = zv.shape[0]
-        x = {k: v.to(dev) for k, v in (noise or self.draw_sample_noise(b, generator)).items()}
+        x = {k: v.to(dev) for k, v in (noise or self.draw_noise(b, generator, 1)).items()}
         clean, bias = {"clean_video": zv}, torch.zeros(b, cfg.blocks, device=dev)
         if parts.tactile:
             clean["clean_tactile"], unit = self.encode(obs["tactile"], cfg.tactile_size)
@@ -857,13 +802,8 @@ class TactileWAM(nn.Module):
                 "action_normalized": x["action"], "bias": bias[:, block - 1],
                 "action": unnormalize(x["action"], self.action_q01, self.action_q99)}
 
-    def set_normalization(self, stats: dict):
-        """stats: {'action_q01', 'action_q99', 'state_q01', 'state_q99'} arrays of D_a values."""
-        for key, value in stats.items():
-            getattr(self, key).copy_(torch.as_tensor(value, dtype=torch.float32))
-
 
 def count_parameters(model: nn.Module, backbone_only: bool = False) -> int:
     """Parameters of the model (backbone_only: the Wan2.2 part, 4,999,787,712 in `full`)."""
-    return sum(p.numel() for name, p in model.named_parameters()
-               if not backbone_only or name.split(".")[0] in WAN_BACKBONE)
+    return sum(p.numel() for k, p in model.named_parameters()
+               if not backbone_only or k.split(".")[0] in WAN_BACKBONE)

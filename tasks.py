@@ -1,7 +1,8 @@
-"""The task suite: each Task's bodies, randomisation, hidden variables, success test and expert.
-
-Imported by envs.py (import envs, not this file, first); tasks build their bodies with envs'
-scene helpers and act through a TactileEnv.
+"""The task suite (paper Sec. 5): each Task's bodies, randomisation, hidden variables, success
+test and expert; TASKS, the registry by name; make(name), its TactileEnv; collect(), the
+experts' demonstrations. Importing this file registers every task with Gymnasium as
+TactileWAM/<name>-v0. Tasks build their scenes with envs' helpers and act through a TactileEnv;
+envs.py never imports this file.
 
 Experts are scripts (Python generators, one action per control step) that move the arm's
 commanded targets, never its measured joints: joints deflect under loads, and an expert that
@@ -9,16 +10,41 @@ corrected those deflections would write the hidden load into its actions. Each e
 hidden variable only from the step at which the touch observation determines it, and says so
 where it reads it. The tactile-blind expert (blind=True) runs the same script with the nominal
 value instead, so its actions never depend on the hidden answer.
+
+Tasks (env.hidden() gives what only touch reveals; -> what the tactile-blind expert assumes)
+  peg     grasped square peg, 1.5 mm clearance; in-hand offset and tilt -> centred, aligned.
+  usb     flat plug, 0.8 mm clearance, socket turned up to 0.5 rad; in-hand offset and tilt.
+  power   two-prong plug, socket turned up to 90 deg either way round (marked, visible);
+          in-hand offset and tilt. The three succeed with the plug seated: deep, centred
+          and upright (InsertTask.success).
+  lift    fragile box of unknown mass: slips if gripped too weakly, fails above 1.6x the
+          grip its weight needs -> the grip for the heaviest box.
+  sort    look-alike boxes, plain or with fine ribs that run one of three ways, one bin each
+          -> ribs across.
+  search  a table-coloured box in the dark, anywhere along a 5 cm line, to be put in a tight
+          tray -> the line's centre.
+  pick    control task (needs_touch False): a box in plain view, picked up.
 """
+import functools
+import glob
+import os
+
+import gymnasium
 import numpy as np
 
-from envs import (CONTACT_N, CONTROL_HZ, FINGER_KP, GEL_SOLIMP, MAX_STEP_M, MAX_TURN_RAD,
-                  OBJ_ARMATURE, PAD_HALF_M, TAXELS, box_xml, opening_to_grip, socket_xml)
+from envs import (ACTION_DIM, CONTACT_N, CONTROL_HZ, FINGER_KP, GEL_SOLIMP, MAX_STEP_M,
+                  MAX_TURN_RAD, MODEL_ACTION_DIM, OBJ_ARMATURE, PAD_HALF_M, TAXELS, TactileEnv,
+                  box_xml, expert_policy, opening_to_grip, socket_xml)
 
 EXPERT_GAIN = 0.6  # fraction of the error corrected per step; 1.0 overshoots the actuator lag
 MOVE_GAIN = 1.0  # the same for moves of the commanded target alone (no lag in the loop)
 GRAVITY_MPS2 = 9.81
 OBJ_CONTACT = {"priority": "1", "solimp": GEL_SOLIMP}  # see PickTask.objects_xml
+# A seated plug (InsertTask.success) is coaxial with its socket. Depth alone also passes a plug
+# dropped into the socket, leaning 7-18 deg on the rim; the expert's stay within 1 deg (2.7
+# under demo noise).
+SEAT_TILT_RAD = np.radians(4.0)
+WALL_GIVE_M = 0.0015  # a pushed plug sinks up to 1.1 mm into the socket's soft walls (demos)
 
 
 def _quat_y(angle):
@@ -120,6 +146,7 @@ class InsertTask(Task):
         self.name, self.instruction, self.max_steps = name, instruction, max_steps
         self.plug = plug  # [(name, pos, half size)] boxes in the plug frame (its grasped part)
         self.tip_z = tip_z  # the plug's lowest point on its axis, in its frame
+        self.clearance_m = clearance_m  # per side, between the plug and its slot
         self.slots = [(cx, hx + clearance_m, hy + clearance_m) for cx, hx, hy in slots]
         self.offset_max_m, self.tilt_max_rad = offset_max_m, tilt_max_rad
         self.yaw_max_rad, self.polarised = yaw_max_rad, polarised
@@ -155,9 +182,15 @@ class InsertTask(Task):
         return b.xpos + b.xmat.reshape(3, 3) @ [0, 0, self.tip_z]
 
     def success(self, env):
-        tip, socket = self.tip(env), env.data.body("socket").xpos
-        inside = np.linalg.norm(tip[:2] - socket[:2]) < 0.005
-        return bool(inside and tip[2] < self.socket_depth_m - self.insert_depth_m)
+        """Seated: the tip insert_depth_m below the socket's top, the plug's axis within the
+        clearance (plus WALL_GIVE_M) of the socket's at the tip, in the socket's frame, and
+        at most SEAT_TILT_RAD from it."""
+        tip, socket = self.tip(env), env.data.body("socket")
+        offset = (tip - socket.xpos) @ socket.xmat.reshape(3, 3)  # socket frame
+        tilt = np.arccos(np.clip(env.data.body("plug").xmat[8], -1, 1))  # the socket's axis is z
+        centred = np.all(np.abs(offset[:2]) <= self.clearance_m + WALL_GIVE_M)
+        deep = tip[2] < self.socket_depth_m - self.insert_depth_m
+        return bool(centred and tilt <= SEAT_TILT_RAD and deep)
 
     def script(self, env, blind):
         s = env.state
@@ -516,6 +549,7 @@ class SearchTask(PickTask):
                     and obj[2] < self.obj_half[2] + 0.006 and env.normal_force.max() < CONTACT_N)
 
 
+# ----------------------------------------------------------------------------- registry
 TASKS = {t.name: t for t in (
     InsertTask("peg", "insert the peg into the hole",
                plug=[("peg", (0, 0, 0), (0.01, 0.01, 0.03))], tip_z=-0.03,
@@ -532,3 +566,123 @@ TASKS = {t.name: t for t in (
                clearance_m=0.001, offset_max_m=0.006, yaw_max_rad=np.pi / 2, polarised=True,
                max_steps=70),
     LiftTask(), SortTask(), SearchTask(), PickControlTask())}
+
+
+def make(name, **options):
+    """The bare env of a task (no Gymnasium wrappers). Options: rgb_size, tactile_size, dim,
+    max_steps, render_mode. gymnasium.make("TactileWAM/<name>-v0", **options) builds the same
+    env inside Gymnasium's checking wrappers."""
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(sorted(TASKS))}")
+    return TactileEnv(TASKS[name], **options)
+
+
+# ----------------------------------------------------------------------------- demonstrations
+NOISE_STD = 0.1  # executed-action noise on the used motion dims (labels stay clean)
+
+
+def collect(task, episodes, seed, out_dir, noise_std=NOISE_STD, workers=1, **options):
+    """Record expert demonstrations, one .npz per episode; returns the paths of all of them.
+
+    The executed action is the expert's plus Gaussian noise (not on grip), while the stored
+    label is the expert's own action at every visited state, so demos show corrections.
+    Keys: rgb (T+1, H, W, 3) uint8, tactile (T+1, Ht, Wt, 3) uint8, state (T+1, 8) float32,
+    action (T, 8) float32 expert labels zero-padded, executed (T, 8) float32, action_mask (8,),
+    state_mask (8,) bool, instruction str, normal_force (T+1, 2) N, slip (T+1, 2) m/s,
+    shear (T+1, 2, 2) m, depth (T+1, 2, TAXELS, TAXELS) m, success bool, seed int,
+    control_hz int. Episode i uses reset seed and noise drawn from (seed, i): reproducible.
+    Each file is written to a temporary name and renamed, so a killed collection leaves only
+    whole episodes; run again, it skips them and gives the files of an uninterrupted run. Two
+    runs collecting the same set side by side (a sweep's variants of one seed) leave each
+    other's temporary files alone and write the same files.
+    `workers` > 1 records episodes in that many processes; as each episode depends on (seed,
+    i) alone, the files hold the same arrays as a serial collection's (tested).
+    """
+    from tqdm import tqdm
+
+    os.makedirs(out_dir, exist_ok=True)
+    for stale in glob.glob(os.path.join(out_dir, f"{task}_*.npz.tmp*")):
+        if not _alive(int(stale.rsplit(".tmp", 1)[1])):  # a killed write, not another run's
+            os.remove(stale)
+    paths = [os.path.join(out_dir, f"{task}_{i:05d}.npz") for i in range(episodes)]
+    todo = [i for i, p in enumerate(paths) if not os.path.exists(p)]
+    job = functools.partial(_collect_episodes, task, seed, out_dir, noise_std, options)
+    chunks = [todo[k : k + 10] for k in range(0, len(todo), 10)]  # an env per chunk
+    bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"collect {task}")
+    if workers > 1 and len(chunks) > 1:
+        import multiprocessing
+
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+            for done in pool.imap_unordered(job, chunks):
+                bar.update(len(done))
+    else:
+        for chunk in chunks:
+            bar.update(len(job(chunk)))
+    bar.close()
+    return paths
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # another user's process
+    return True
+
+
+def _collect_episodes(task, seed, out_dir, noise_std, options, indices):
+    """Record episodes `indices` of a collection (see collect); returns their paths."""
+    env = make(task, **options)
+    noise_mask = env.action_mask.copy()
+    noise_mask[6:] = False
+    paths = []
+    for i in indices:
+        path = os.path.join(out_dir, f"{task}_{i:05d}.npz")
+        paths.append(path)
+        ep_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
+        noise_rng = np.random.default_rng([seed, i, 1])
+        obs, info = env.reset(seed=ep_seed)
+        policy = expert_policy(env)
+        frames = {k: [obs[k]] for k in obs}
+        contact = {k: [info[k]] for k in ("normal_force", "slip", "shear", "depth")}
+        labels, executed = [], []
+        done = False
+        while not done:
+            label = np.zeros(MODEL_ACTION_DIM, dtype=np.float32)
+            label[:ACTION_DIM] = policy(obs)
+            label *= env.action_mask
+            act = label + noise_rng.normal(0.0, noise_std, MODEL_ACTION_DIM) * noise_mask
+            act = np.clip(act, -1, 1).astype(np.float32)
+            obs, _, terminated, truncated, info = env.step(act)
+            done = terminated or truncated
+            labels.append(label)
+            executed.append(act)
+            for k in frames:
+                frames[k].append(obs[k])
+            for k in contact:
+                contact[k].append(info[k])
+        tmp = f"{path}.tmp{os.getpid()}"
+        try:
+            with open(tmp, "wb") as f:  # a file object: savez would append .npz to a name
+                np.savez_compressed(
+                    f, **{k: np.stack(v) for k, v in frames.items()},
+                    **{k: np.stack(v).astype(np.float32) for k, v in contact.items()},
+                    action=np.stack(labels), executed=np.stack(executed),
+                    action_mask=env.action_mask, state_mask=env.state_mask,
+                    instruction=np.str_(env.instruction), success=np.bool_(info["success"]),
+                    seed=np.int64(ep_seed), control_hz=np.int64(CONTROL_HZ))
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+    env.close()
+    return paths
+
+
+# ----------------------------------------------------------------------------- Gymnasium
+# Every task as TactileWAM/<name>-v0. No TimeLimit wrapper: the env truncates at max_steps.
+for _name in TASKS:
+    gymnasium.register(f"TactileWAM/{_name}-v0", entry_point=f"{__name__}:make",
+                       kwargs={"name": _name})

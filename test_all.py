@@ -4,6 +4,7 @@ import functools
 import json
 import math
 import os
+import zlib
 
 import numpy as np
 import pytest
@@ -12,10 +13,11 @@ import torch
 import attention as attn
 import envs
 import proxy
-from tactile_wam import (PRESETS, VARIANTS, CausalVAE, Config, FlowSchedule, TactileWAM, patchify,
-                         unpatchify,
-                         check_batch, count_parameters, euler_step, example_batch, interpolate,
-                         mosaic, normalize, predict_x0, unnormalize, velocity_target)
+import tasks
+from tactile_wam import (PRESETS, VARIANTS, CausalVAE, Config, FlowSchedule, TactileWAM,
+                         count_parameters, euler_step, interpolate, mosaic, normalize, patchify,
+                         predict_x0, rope_angles, unnormalize, unpatchify, velocity_target)
+from train import check_batch, example_batch
 
 # ----------------------------------------------------------------------------- proxy Phi
 
@@ -115,25 +117,24 @@ def test_proxy_tensors_have_paper_shapes():
 
 def test_proxy_loss_is_weighted_smooth_l1():
     a, b = torch.zeros(2, 4, 8, 6), torch.full((2, 4, 8, 6), 0.5)
-    assert proxy.proxy_loss(a, b).item() == pytest.approx(0.05 * 0.5 * 0.5**2)
+    assert proxy.proxy_loss(a, b).item() == pytest.approx(0.5 * 0.5**2)
 
 # ----------------------------------------------------------------------------- masks
 
 # Two blocks, one latent frame per block, one token per frame, one action per block:
-# clean video f0 f1 | noisy video f1 f2 | clean touch f0 f1 | noisy touch f1 f2 | a1 a2 | s1 s2
-NAMES = ["cv0", "cv1", "nv1", "nv2", "ct0", "ct1", "nt1", "nt2", "a1", "a2", "s1", "s2"]
-READS_CLOSED = {
+# clean video f0 f1 | clean touch f0 f1 | noisy video f1 f2 | noisy touch f1 f2 | a1 a2 | s1 s2
+NAMES = ["cv0", "cv1", "ct0", "ct1", "nv1", "nv2", "nt1", "nt2", "a1", "a2", "s1", "s2"]
+# eq:videoclean as written: no video query reads a tactile key, noisy video reads its action.
+READS_VIDEOCLEAN = {
     "cv0": "cv0", "cv1": "cv0 cv1",
     "ct0": "cv0 ct0", "ct1": "cv0 cv1 ct0 ct1",
-    "nv1": "cv0 nv1 s1", "nv2": "cv0 cv1 nv2 s2",
+    "nv1": "cv0 nv1 a1 s1", "nv2": "cv0 cv1 nv2 a2 s2",
     "nt1": "cv0 ct0 nv1 nt1 a1 s1", "nt2": "cv0 cv1 ct0 ct1 nv2 nt2 a2 s2",
     "a1": "cv0 ct0 nv1 nt1 a1 s1", "a2": "cv0 cv1 ct0 ct1 nv2 nt2 a2 s2",
     "s1": "s1", "s2": "s2",
 }
-# Eq. 10 as written: no video query reads a tactile key, noisy video still reads its action.
-READS_LITERAL = {**READS_CLOSED, "nv1": "cv0 nv1 a1 s1", "nv2": "cv0 cv1 nv2 a2 s2"}
 # Without VideoClean, video also reads the touch the block-causal rule admits.
-READS_NAIVE = {**READS_CLOSED, "cv0": "cv0 ct0", "cv1": "cv0 cv1 ct0 ct1",
+READS_NAIVE = {**READS_VIDEOCLEAN, "cv0": "cv0 ct0", "cv1": "cv0 cv1 ct0 ct1",
                "nv1": "cv0 ct0 nv1 nt1 a1 s1", "nv2": "cv0 cv1 ct0 ct1 nv2 nt2 a2 s2"}
 
 
@@ -141,24 +142,31 @@ def _small_layout():
     return attn.token_layout(2, 1, 1, 1, 1)
 
 
-@pytest.mark.parametrize("videoclean, rule, table", [
-    (True, "literal", READS_LITERAL), (True, "closed", READS_CLOSED),
-    (False, "literal", READS_NAIVE), (False, "closed", READS_NAIVE)])
-def test_mask_matches_the_teacher_forcing_table(videoclean, rule, table):
-    allowed = attn.build_mask(_small_layout(), videoclean, rule)
+@pytest.mark.parametrize("videoclean, table", [(True, READS_VIDEOCLEAN), (False, READS_NAIVE)])
+def test_mask_matches_the_teacher_forcing_table(videoclean, table):
+    allowed = attn.build_mask(_small_layout(), videoclean)
     for i, q in enumerate(NAMES):
         got = {NAMES[j] for j in range(len(NAMES)) if allowed[i, j]}
         assert got == set(table[q].split()), q
 
 
-@pytest.mark.parametrize("videoclean", [True, False])
-def test_actions_off_future_touch_removes_those_links_only(videoclean):
-    lay = attn.token_layout(3, 2, 2, 3, 4)
-    paper = attn.build_mask(lay, videoclean)
-    tried = attn.build_mask(lay, videoclean, actions_read_future_touch=False)
-    cut = ((lay.group == attn.ACTION)[:, None] & (lay.group == attn.FUTURE_TACTILE)[None])
-    assert (paper & cut).any() and not (tried & cut).any()
-    assert torch.equal(tried, paper & ~cut)
+@pytest.mark.parametrize("variant", ["full", "rgb"])
+def test_sampling_sequence_is_the_training_one_with_the_clean_past_first(variant):
+    cfg = Config.preset("tiny", variant=variant, blocks=3)
+    model = TactileWAM(cfg)
+    lay = model.layout
+    key = torch.stack([lay.group, lay.block, lay.clean.long(), lay.frame, lay.patch], 1).tolist()
+    for block in (1, 2, 3):
+        sub, allowed, rope = model.sequence(now=block)
+        n = int(sub.clean.sum())
+        assert sub.clean[:n].all() and not sub.clean[n:].any()  # the KV cache is a prefix
+        assert (sub.block[:n] < block).all() and (sub.block[n:] == block).all()
+        rows = torch.stack([sub.group, sub.block, sub.clean.long(), sub.frame, sub.patch], 1)
+        idx = torch.tensor([key.index(r) for r in rows.tolist()])
+        want = (lay.clean & (lay.block < block)) | (~lay.clean & (lay.block == block))
+        assert sorted(idx.tolist()) == want.nonzero()[:, 0].tolist()
+        assert torch.equal(allowed, model.allowed[idx][:, idx])
+        torch.testing.assert_close(rope, model.rope[:, idx], rtol=0, atol=0)
 
 
 def test_mask_properties_on_the_full_layout():
@@ -175,17 +183,20 @@ def test_mask_properties_on_the_full_layout():
     assert not (allowed & lay.clean[:, None] & ~lay.clean[None]).any()  # clean reads clean only
     video_q = (lay.group == attn.VIDEO)[:, None]
     touch_k = ((lay.group == attn.TACTILE_HISTORY) | (lay.group == attn.FUTURE_TACTILE))[None]
-    assert not (allowed & video_q & touch_k).any()  # Eq. 10
+    assert not (allowed & video_q & touch_k).any()  # eq:videoclean
     assert allowed.diagonal().all()
     naive = attn.build_mask(lay, videoclean=False)
     assert (naive & video_q & touch_k).any()
-    assert len(lay) == 7 * 50 + 8 * 50 + 7 * 50 + 8 * 50 + 96 + 4
+    assert len(lay) == 7 * 50 + 7 * 50 + 8 * 50 + 8 * 50 + 96 + 4
+    assert [(g, c) for g, c, _ in lay.runs] == [
+        (attn.VIDEO, True), (attn.TACTILE_HISTORY, True), (attn.VIDEO, False),
+        (attn.FUTURE_TACTILE, False), (attn.ACTION, False), (attn.STATE, False)]
 
 
 def test_bias_touches_only_action_to_touch_of_the_same_block():
     lay = attn.token_layout(3, 2, 2, 3, 4)
     b = torch.tensor([[0.5, 1.0, 1.5]])
-    bias = attn.bias_matrix(lay, b, latents_per_block=2)[0]  # Eq. 13: keys="future"
+    bias = attn.bias_matrix(lay, b)[0]
     rows, cols = bias.nonzero(as_tuple=True)
     assert (lay.group[rows] == attn.ACTION).all()
     assert (lay.group[cols] == attn.FUTURE_TACTILE).all()
@@ -196,27 +207,13 @@ def test_bias_touches_only_action_to_touch_of_the_same_block():
     assert len(rows) == 3 * 4 * (2 * 3)
 
 
-def test_bias_on_the_anchor_is_an_option():
-    lay = attn.token_layout(3, 2, 2, 3, 4)
-    b = torch.tensor([[0.5, 1.0, 1.5]])
-    bias = attn.bias_matrix(lay, b, 2, keys="future+anchor")[0]
-    future = attn.bias_matrix(lay, b, 2, keys="future")[0]
-    rows, cols = (bias - future).nonzero(as_tuple=True)
-    assert (lay.group[cols] == attn.TACTILE_HISTORY).all()
-    # The clean touch at the anchor u_i = (i - 1) L, the newest clean latent block i may read.
-    assert (lay.frame[cols] == (lay.block[rows] - 1) * 2).all()
-    assert len(rows) == 3 * 4 * 3
-    with pytest.raises(ValueError, match="bias keys"):
-        attn.bias_matrix(lay, b, 2, keys="all")
-
-
 def test_flex_attention_matches_sdpa():
     pytest.importorskip("torch.nn.attention.flex_attention")
     torch.manual_seed(0)
     lay = attn.token_layout(2, 1, 4, 4, 3)
     n = len(lay)
     q, k, v = (torch.randn(2, 2, n, 16) for _ in range(3))
-    bias = attn.bias_matrix(lay, torch.tensor([[0.3, 0.7], [1.0, 0.0]]), 1)
+    bias = attn.bias_matrix(lay, torch.tensor([[0.3, 0.7], [1.0, 0.0]]))
     mask = attn.additive_mask(attn.build_mask(lay, True), bias)
     try:
         flex = attn.attend(q, k, v, mask, "flex")
@@ -236,11 +233,12 @@ def test_patch_order_is_wans():
 
 
 def test_rope_puts_each_blocks_touch_actions_and_state_together():
-    model = TactileWAM(Config.preset("tiny", blocks=3, latents_per_block=2))
+    model = TactileWAM(Config.preset("tiny", blocks=3, latents_per_block=2, actions_per_block=8))
     lay, cfg = model.layout, model.cfg
     p = model.tactile_grid[0] * model.tactile_grid[1]
     # Channel 0 rotates with frequency 1: its angle is the 1-D position itself.
-    pos = model.angles[:, 0].double()
+    angles = rope_angles(lay, cfg)
+    pos = angles[:, 0].double()
     for c in range(1, cfg.blocks + 1):
         touch = pos[(lay.group == attn.FUTURE_TACTILE) & (lay.block == c)]
         action = pos[(lay.group == attn.ACTION) & (lay.block == c)]
@@ -249,7 +247,7 @@ def test_rope_puts_each_blocks_touch_actions_and_state_together():
         assert state.item() == p * (c - 1) * cfg.latents_per_block  # the anchor frame
     noisy = (lay.group == attn.FUTURE_TACTILE) & (lay.frame == 1)
     clean = (lay.group == attn.TACTILE_HISTORY) & (lay.frame == 1)
-    torch.testing.assert_close(model.angles[noisy], model.angles[clean])  # shared copies
+    torch.testing.assert_close(angles[noisy], angles[clean])  # shared copies
 
 # ----------------------------------------------------------------------------- VAE and images
 
@@ -328,6 +326,32 @@ def test_normalization_round_trip_and_zero_range():
     torch.testing.assert_close(y, torch.tensor([[-0.5, 0.5, 7.0], [1.0, -1.0, 1.0]]))
     torch.testing.assert_close(unnormalize(y[:1], q01, q99), x[:1])
 
+
+def test_normalization_is_fitted_on_all_episodes_pooled():
+    """App. B: the 1st / 99th percentiles of all episodes' steps pooled (episodes of unequal
+    length and range), 0 and 0 on padding; a constant dim gets q01 = q99 and keeps its value."""
+    from train import fit_normalization
+
+    rng = np.random.default_rng(0)
+    mask = np.array([True] * 6 + [False, True])  # dim 6 pads
+    episodes = []
+    for steps, scale, shift in ((30, 0.1, 0.0), (70, 5.0, 3.0)):
+        ep = {key: scale * rng.standard_normal((steps, 8)) + shift for key in ("action", "state")}
+        ep["action"][:, 5] = 0.25  # zero range
+        episodes.append({**ep, "action_mask": mask, "state_mask": mask})
+    stats = fit_normalization(episodes)
+    for key in ("action", "state"):
+        pooled = np.concatenate([ep[key] for ep in episodes])
+        q01, q99 = stats[f"{key}_q01"], stats[f"{key}_q99"]
+        assert q01.dtype == q99.dtype == np.float32
+        expected = np.where(mask, np.percentile(pooled, [1, 99], axis=0), 0)
+        np.testing.assert_allclose(np.stack([q01, q99]), expected, rtol=1e-6, atol=1e-6)
+        assert q01[6] == q99[6] == 0
+    assert stats["action_q01"][5] == stats["action_q99"][5] == np.float32(0.25)
+    x = torch.full((1, 8), 0.7)
+    y = normalize(x, torch.from_numpy(stats["action_q01"]), torch.from_numpy(stats["action_q99"]))
+    assert y[0, 5] == y[0, 6] == x[0, 5]  # zero-range dims pass through
+
 # ----------------------------------------------------------------------------- presets
 
 
@@ -364,6 +388,10 @@ def test_config_errors_name_the_field():
         Config.preset("huge")
     with pytest.raises(ValueError, match="image_size"):
         Config.preset("tiny", image_size=(30, 64))
+    with pytest.raises(ValueError, match="actions_per_block must be a multiple"):
+        Config.preset("tiny", actions_per_block=6)  # 4 frames a block: 1.5 actions a frame
+    with pytest.raises(TypeError, match="state_in_actions"):  # options tried, not adopted
+        Config.preset("tiny", state_in_actions=True)
 
 
 def test_variants_are_the_papers():
@@ -385,10 +413,10 @@ def test_example_batch_is_valid_and_gives_every_log(variant):
     torch.manual_seed(0)
     loss, logs = TactileWAM(cfg).loss(batch)
     assert torch.isfinite(loss)
-    for key in ["loss", "video", "tactile", "action", "proxy"] + [
-            f"{name}/block{c}" for name in ("video", "tactile", "action", "proxy") for c in (1, 2)
-            if VARIANTS[variant].tactile or name in ("video", "action")]:
-        assert isinstance(logs[key], float), key
+    parts = VARIANTS[variant]
+    want = ["loss", "video", "action"] + ["tactile"] * parts.tactile + ["proxy"] * parts.proxy_loss
+    assert sorted(logs) == sorted(want)  # no proxy decode where the proxy loss is off
+    assert all(isinstance(v, float) for v in logs.values())
 
 
 def test_example_batch_fits_the_full_preset():
@@ -412,7 +440,7 @@ def test_bad_batches_raise_value_errors(key, change, message):
     else:
         batch[key] = change
     with pytest.raises(ValueError, match=message):
-        TactileWAM(cfg).loss(batch)
+        check_batch(cfg, batch)
 
 # ----------------------------------------------------------------------------- the model
 
@@ -420,6 +448,19 @@ def test_bad_batches_raise_value_errors(key, change, message):
 def _losses(model, batch, seed=0):
     torch.manual_seed(seed)
     return model.loss(batch)[1]
+
+
+def _velocities(model, batch, seed=0):
+    """The loss's predicted velocities per block: {video, action: [block 1, .., block C]}."""
+    seen, original = {}, model.velocities
+    model.velocities = lambda *a: seen.setdefault("v", original(*a))
+    try:
+        _losses(model, batch, seed)
+    finally:
+        model.velocities = original
+    cfg = model.cfg
+    return {"video": seen["v"]["video"].split(cfg.latents_per_block, dim=2),
+            "action": seen["v"]["action"].split(cfg.actions_per_block, dim=1)}
 
 
 def _replace_touch(batch):
@@ -438,19 +479,17 @@ def _perturb(model, scale=0.1, seed=0):
     return model
 
 
-@pytest.mark.parametrize("variant, rule, depth, invariant", [
-    ("videoclean", "closed", 4, True), ("full", "closed", 4, True),
-    ("full", "literal", 1, True),  # action keys carry no touch before the first layer
-    ("videoclean", "literal", 2, False), ("full", "literal", 2, False)])  # via action keys
-def test_videoclean_rules_and_touch_in_video(variant, rule, depth, invariant):
+@pytest.mark.parametrize("variant, depth, invariant", [
+    ("full", 1, True),  # action keys carry no touch before the first layer
+    ("videoclean", 2, False), ("full", 2, False)])  # from the second on, through action keys
+def test_videoclean_keeps_touch_out_of_the_first_layers_video(variant, depth, invariant):
     torch.manual_seed(1)
-    model = _perturb(TactileWAM(Config.preset("tiny", variant=variant, videoclean_rule=rule,
-                                              depth=depth)))
+    model = _perturb(TactileWAM(Config.preset("tiny", variant=variant, depth=depth)))
     batch = example_batch(model.cfg)
-    a, b = _losses(model, batch), _losses(model, _replace_touch(batch))
-    for key in ("video", "video/block1", "video/block2"):
-        assert (a[key] == b[key]) == invariant, key
-    assert a["action"] != b["action"]
+    a, b = _velocities(model, batch), _velocities(model, _replace_touch(batch))
+    for va, vb in zip(a["video"], b["video"]):
+        assert torch.equal(va, vb) == invariant
+    assert not torch.equal(a["action"][0], b["action"][0])
 
 
 def test_naive_video_depends_on_touch():
@@ -488,17 +527,16 @@ def test_earlier_blocks_do_not_see_the_last_block():
     k = (cfg.blocks - 1) * cfg.actions_per_block
     changed["action"] = batch["action"].clone()
     changed["action"][:, k:] = other["action"][:, k:]
-    a, b = _losses(model, batch), _losses(model, changed)
-    for c in range(1, cfg.blocks):
-        assert a[f"video/block{c}"] == b[f"video/block{c}"]
-        assert a[f"action/block{c}"] == b[f"action/block{c}"]
-    assert a[f"video/block{cfg.blocks}"] != b[f"video/block{cfg.blocks}"]
+    a, b = _velocities(model, batch), _velocities(model, changed)
+    for key in ("video", "action"):
+        for c in range(cfg.blocks - 1):
+            assert torch.equal(a[key][c], b[key][c]), (key, c)
+        assert not torch.equal(a[key][-1], b[key][-1])
 
 
-@pytest.mark.parametrize("state_in_actions", [False, True])
-def test_cached_sampling_equals_recomputing_the_past(state_in_actions):
+def test_cached_sampling_equals_recomputing_the_past():
     torch.manual_seed(3)
-    cfg = Config.preset("tiny", state_in_actions=state_in_actions)
+    cfg = Config.preset("tiny")
     model = TactileWAM(cfg)
     _train_a_little(model)
     model.eval()
@@ -520,7 +558,7 @@ def test_sample_returns_unnormalised_actions():
     torch.manual_seed(4)
     cfg = Config.preset("tiny")
     model = TactileWAM(cfg).eval()
-    model.set_normalization({"action_q01": torch.zeros(8), "action_q99": torch.full((8,), 4.0)})
+    model.action_q01.zero_(), model.action_q99.fill_(4.0)
     batch = example_batch(cfg)
     obs = {"video": batch["video"][:, :1], "tactile": batch["tactile"][:, :1],
            "tactile_prev": batch["tactile_prev"], "state": batch["state"][:, 0],
@@ -591,16 +629,17 @@ def test_state_tokens_take_their_blocks_action_level():
     assert (t[state] == t[(lay.group == attn.ACTION) & (lay.frame % 4 == 0)]).all()
 
 
-@pytest.mark.parametrize("anchor, independent", [("observed", True), ("predicted", False)])
-def test_proxy_anchor_of_block_two(anchor, independent):
-    cfg = Config.preset("tiny", proxy_anchor=anchor)
+def test_block_two_proxy_starts_from_the_observed_anchor():
+    cfg = Config.preset("tiny")
     model = _perturb(TactileWAM(cfg))
-    batch, noise = example_batch(cfg), _fixed_noise(model)
-    changed = {**noise, "tactile": noise["tactile"].clone()}
-    changed["tactile"][:, :, :cfg.latents_per_block] *= -1  # block 1's tactile noise only
-    a, b = model.loss(batch, noise=noise)[1], model.loss(batch, noise=changed)[1]
-    assert a["proxy/block1"] != b["proxy/block1"]
-    assert (a["proxy/block2"] == b["proxy/block2"]) == independent
+    g = torch.Generator().manual_seed(0)
+    zt = torch.randn(2, cfg.latent_channels, cfg.latent_frames, 4, 8, generator=g)
+    x0_hat = torch.randn(2, cfg.latent_channels, cfg.latent_frames - 1, 4, 8, generator=g)
+    changed = x0_hat.clone()
+    changed[:, :, :cfg.latents_per_block] *= -1  # block 1's prediction only
+    a, b = (proxy.predicted_proxy(model.vae, z, x, cfg.blocks, cfg.latents_per_block)
+            for z, x in ((zt, x0_hat), (zt, changed)))
+    assert not torch.equal(a[:, 0], b[:, 0]) and torch.equal(a[:, 1], b[:, 1])
 
 
 # Losses of one fixed batch and noise, computed by commit d0995ee, before the speed work of
@@ -621,11 +660,94 @@ def test_the_loss_of_a_fixed_batch_is_the_baselines(variant):
     cfg = Config.preset("tiny", variant=variant)
     model = _perturb(TactileWAM(cfg))
     loss, logs = model.loss(example_batch(cfg), noise=_fixed_noise(model))
-    got = {"loss": loss.item(), **{k: logs[k] for k in ("video", "tactile", "action", "proxy")}}
+    got = {"loss": loss.item(), **{k: logs.get(k, 0.0) for k in ("video", "tactile", "action",
+                                                                 "proxy")}}
     want = D0995EE_LOSSES[variant]
     assert got["proxy"] == pytest.approx(want["proxy"], rel=1e-5, abs=1e-12)
     assert {k: got[k] for k in want if k != "proxy"} == pytest.approx(
         {k: want[k] for k in want if k != "proxy"}, rel=1e-6)
+
+
+def _named_weights(model):
+    """Weights that depend on each parameter's name and shape only, not on module order."""
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            r = torch.randn(p.shape, generator=torch.Generator().manual_seed(zlib.crc32(
+                name.encode())))
+            if p.ndim >= 2 and not name.endswith("modulation"):
+                p.copy_(r / (p.numel() / p.shape[0]) ** 0.5)
+            else:
+                p.copy_(1 + 0.1 * r if p.ndim == 1 and name.endswith("weight") else 0.1 * r)
+    model.vae.freeze()
+    return model
+
+
+def _golden_noise(cfg, b=2):
+    g = torch.Generator().manual_seed(0)
+    lat = (b, cfg.latent_channels, cfg.blocks * cfg.latents_per_block)
+    noise = {"level": torch.randint(0, cfg.train_levels, (b, cfg.blocks), generator=g),
+             "video": torch.randn(*lat, *cfg.latent_hw(cfg.image_size), generator=g),
+             "action": torch.randn(b, cfg.actions, cfg.action_dim, generator=g),
+             "tactile": torch.randn(*lat, *cfg.latent_hw(cfg.tactile_size), generator=g)}
+    return noise if cfg.parts.tactile else {k: v for k, v in noise.items() if k != "tactile"}
+
+
+# Made at commit e5ff1a1, before the core was rewritten: the loss terms of named weights on
+# example_batch() with _golden_noise(), then the sums of the actions that sample() draws for
+# blocks 1 and 2 (3 Euler steps, generator seed 1). Variants without the proxy loss logged an
+# unweighted proxy there; they no longer decode it.
+E5FF1A1 = {
+    "bias_only": (
+        {"loss": 3.9053843021392822, "video": 1.8238773345947266,
+         "tactile": 1.2389204502105713, "action": 0.8425864577293396},
+        (14.466652732342482, 14.861030884087086)),
+    "force_only": (
+        {"loss": 3.899364471435547, "video": 1.8263380527496338,
+         "tactile": 1.239494800567627, "action": 0.8335296511650085,
+         "proxy": 3.6608435038942844e-05},
+        (15.605977853760123, 15.269060727208853)),
+    "full": (
+        {"loss": 3.905386209487915, "video": 1.8238773345947266,
+         "tactile": 1.2389204502105713, "action": 0.8425864577293396,
+         "proxy": 3.661475420813076e-05},
+        (14.466652732342482, 14.861030884087086)),
+    "naive": (
+        {"loss": 3.8902595043182373, "video": 1.805992603302002,
+         "tactile": 1.2480087280273438, "action": 0.8362581729888916},
+        (16.171041142195463, 16.434599716216326)),
+    "no_videoclean": (
+        {"loss": 3.900561809539795, "video": 1.8051536083221436,
+         "tactile": 1.2474814653396606, "action": 0.8479250073432922,
+         "proxy": 3.658213245216757e-05},
+        (14.559250473976135, 15.617351680994034)),
+    "rgb": (
+        {"loss": 2.673602819442749, "video": 1.831883430480957,
+         "action": 0.8417193293571472},
+        (15.642233554273844, 15.114605961367488)),
+    "videoclean": (
+        {"loss": 3.899362564086914, "video": 1.8263380527496338,
+         "tactile": 1.239494800567627, "action": 0.8335296511650085},
+        (15.605977853760123, 15.269060727208853)),
+}
+
+
+@pytest.mark.parametrize("variant", sorted(E5FF1A1))
+def test_losses_and_samples_are_those_of_e5ff1a1(variant):
+    cfg = Config.preset("tiny", variant=variant)
+    model = _named_weights(TactileWAM(cfg))
+    batch = example_batch(cfg)
+    loss, logs = model.loss(batch, noise=_golden_noise(cfg))
+    want, sums = E5FF1A1[variant]
+    assert {"loss": loss.item(), **logs} == pytest.approx({**want, "loss": want["loss"]},
+                                                          rel=1e-5)
+    model.eval()
+    for block, total in zip((1, 2), sums):
+        n = 1 + (block - 1) * cfg.frames_per_block
+        obs = {"video": batch["video"][:, :n], "tactile": batch["tactile"][:, :n],
+               "tactile_prev": batch["tactile_prev"], "state": batch["state"][:, block - 1],
+               "text_tokens": batch["text_tokens"]}
+        out = model.sample(obs, block, steps=3, generator=torch.Generator().manual_seed(1))
+        assert out["action_normalized"].sum().item() == pytest.approx(total, rel=1e-5)
 
 
 def test_precomputed_touch_targets_give_the_same_loss():
@@ -643,57 +765,28 @@ def test_precomputed_touch_targets_give_the_same_loss():
     assert logs_pre == logs
 
 
-def test_action_change_weight_adds_weight_at_label_jumps_only():
-    cfg = Config.preset("tiny", variant="rgb", action_change_weight=4.0)
-    model = _perturb(TactileWAM(cfg))
-    action = torch.zeros(1, 5, cfg.action_dim)
-    action[0, 3:, -1] = 1.0  # the grip closes at step 3
-    action[0, 1, 0] = 0.4  # a move below CHANGE_EVENT
-    mask = torch.ones_like(action, dtype=torch.bool)
-    emphasis = model.change_emphasis(action, mask)
-    expected = torch.ones_like(action)
-    expected[0, 3, -1] = 5.0
-    assert torch.equal(emphasis, expected)
-    mask[0, 2, -1] = False  # a jump from a padded element is no jump
-    assert torch.equal(model.change_emphasis(action, mask), torch.ones_like(action))
-    # On a batch: random labels jump (52 elements), so the action loss grows and the video loss
-    # stays; labels that never jump give the paper's logs exactly.
-    batch, noise = example_batch(cfg, 2, seed=1), _fixed_noise(model)
-    paper = _perturb(TactileWAM(Config.preset("tiny", variant="rgb")))
-    paper.load_state_dict(model.state_dict())
-    _, logs = model.loss(batch, noise=noise)
-    _, logs_paper = paper.loss(batch, noise=noise)
-    assert logs["video"] == logs_paper["video"] and logs["action"] > logs_paper["action"]
-    flat = {**batch, "action": batch["action"][:, :1].expand_as(batch["action"]).contiguous()}
-    _, logs = model.loss(flat, noise=noise)
-    _, logs_paper = paper.loss(flat, noise=noise)
-    assert logs == logs_paper
-
-
-def test_streamed_proxy_decode_equals_decoding_each_block():
-    cfg = Config.preset("tiny", blocks=3, latents_per_block=2)
+def test_predicted_proxy_of_a_block_reads_its_prediction_and_the_observed_past_only():
+    cfg = Config.preset("tiny", blocks=3, latents_per_block=2, actions_per_block=8)
     model = _perturb(TactileWAM(cfg))
     g = torch.Generator().manual_seed(0)
     zt = torch.randn(2, cfg.latent_channels, cfg.latent_frames, 4, 8, generator=g)
     x0_hat = torch.randn(2, cfg.latent_channels, cfg.latent_frames - 1, 4, 8, generator=g,
                          requires_grad=True)
-    lpb, n = cfg.latents_per_block, cfg.frames_per_block
-    reference = []  # Eq. S9 read directly: block c decoded after the observed latents of < c
-    for c in range(cfg.blocks):
-        lat = torch.cat([zt[:, :, :1 + c * lpb], x0_hat[:, :, c * lpb:(c + 1) * lpb]], dim=2)
-        frames = (model.vae.decode(lat)[:, :, -(n + 1):].transpose(1, 2) + 1) / 2
-        reference.append(proxy.phi(frames[:, :-1], frames[:, 1:]))
-    reference = torch.stack(reference, dim=1)
-    (grad_ref,) = torch.autograd.grad(reference.square().sum(), x0_hat)
-    streamed = model.predicted_proxy(zt, x0_hat)
-    (grad,) = torch.autograd.grad(streamed.square().sum(), x0_hat)
-    torch.testing.assert_close(streamed, reference, rtol=1e-5, atol=1e-7)
-    torch.testing.assert_close(grad, grad_ref, rtol=1e-4, atol=1e-7)
+    lpb = cfg.latents_per_block
+    f = proxy.predicted_proxy(model.vae, zt, x0_hat, cfg.blocks, lpb)
+    assert f.shape == (2, cfg.blocks, cfg.frames_per_block, 6)
+    for c in range(cfg.blocks):  # the gradient of block c reaches block c's latents only
+        (grad,) = torch.autograd.grad(f[:, c].square().sum(), x0_hat, retain_graph=True)
+        assert (grad.abs().sum((0, 1, 3, 4)) > 0).tolist() == [
+            c * lpb <= i < (c + 1) * lpb for i in range(cfg.blocks * lpb)]
+    later = zt.clone()
+    later[:, :, 2 + lpb:] = 0  # observed latent frames 4 on: only the third block reads them
+    g = proxy.predicted_proxy(model.vae, later, x0_hat, cfg.blocks, lpb)
+    assert torch.equal(g[:, :2], f[:, :2]) and not torch.equal(g[:, 2], f[:, 2])
 
 
-@pytest.mark.parametrize("state_in_actions", [False, True])
-def test_sample_velocity_equals_the_training_forward(state_in_actions):
-    cfg = Config.preset("tiny", state_in_actions=state_in_actions)
+def test_sample_velocity_equals_the_training_forward():
+    cfg = Config.preset("tiny")
     model = _perturb(TactileWAM(cfg)).eval()
     batch = example_batch(cfg)
     noise = _fixed_noise(model)
@@ -793,7 +886,7 @@ def test_background_without_contact():
     marker = np.abs(rest.astype(int) - (envs.GEL_RGB * 255).round()).sum(-1) > 30
     assert 0.02 < marker.mean() < 0.3  # a marker grid on an otherwise uniform gel
     assert np.all(np.abs(rest[~marker].astype(int) - (envs.GEL_RGB * 255).round()) <= 12)
-    env = envs.make("peg")
+    env = tasks.make("peg")
     env.reset(seed=0)
     for _ in range(6):  # let go of the peg and rise away from everything
         obs, *_ , info = env.step(np.array([0, 0, 1, 0, 0, 0, -1], dtype=np.float32))
@@ -808,7 +901,7 @@ def test_deeper_press_larger_deeper_imprint():
     assert (dev[1] > 20).sum() > (dev[0] > 20).sum() > 0  # larger
     assert dev[1].mean() > dev[0].mean()  # deeper
     # In the simulator: a harder grip on the peg presses deeper into the pads.
-    env = envs.make("peg")
+    env = tasks.make("peg")
     depth = []
     for grip in (0.7, 1.0):
         obs, _ = env.reset(seed=1)
@@ -832,7 +925,7 @@ def test_slide_moves_markers_and_flips_phi():
     torch = pytest.importorskip("torch")
     from proxy import phi
 
-    env = envs.make("peg", tactile_size=(64, 128))
+    env = tasks.make("peg", tactile_size=(64, 128))
     signs = []
     for dx in (0.001, -0.001):
         before, after, shear = _slide(env, dx)
@@ -853,8 +946,8 @@ def test_same_seed_bit_identical():
             frames.append(env.step(rng.uniform(-1, 1, 7))[0])
         return frames
 
-    a, b = rollout(envs.make("peg")), rollout(envs.make("peg", dim=True))
-    c = rollout(envs.make("peg", dim=True))
+    a, b = rollout(tasks.make("peg")), rollout(tasks.make("peg", dim=True))
+    c = rollout(tasks.make("peg", dim=True))
     for fb, fc in zip(b, c):
         for k in fb:
             np.testing.assert_array_equal(fb[k], fc[k])
@@ -862,7 +955,7 @@ def test_same_seed_bit_identical():
 
 
 def test_bad_actions_raise():
-    env = envs.make("peg")
+    env = tasks.make("peg")
     env.reset(seed=0)
     with pytest.raises(ValueError, match="shape"):
         env.step(np.zeros(5))
@@ -875,14 +968,14 @@ def test_bad_actions_raise():
 
 def test_unknown_task_lists_valid_names():
     with pytest.raises(ValueError) as err:
-        envs.make("nope")
-    for name in envs.TASKS:
+        tasks.make("nope")
+    for name in tasks.TASKS:
         assert name in str(err.value)
 
 
-@pytest.mark.parametrize("name", sorted(envs.TASKS))
+@pytest.mark.parametrize("name", sorted(tasks.TASKS))
 def test_random_episodes(name):
-    env = envs.make(name)
+    env = tasks.make(name)
     rng = np.random.default_rng(0)
     for seed in range(2):
         obs, info = env.reset(seed=seed)
@@ -899,18 +992,48 @@ def test_random_episodes(name):
 
 
 def test_suite_declares_hidden_variables():
-    needs = [name for name, task in envs.TASKS.items() if task.needs_touch]
-    assert len(needs) >= 5 and len(envs.TASKS) > len(needs)  # and a control task
-    for name in envs.TASKS:
-        env = envs.make(name)
+    needs = [name for name, task in tasks.TASKS.items() if task.needs_touch]
+    assert len(needs) >= 5 and len(tasks.TASKS) > len(needs)  # and a control task
+    for name in tasks.TASKS:
+        env = tasks.make(name)
         env.reset(seed=0)
         hidden = env.hidden()
         assert hidden and all(type(v) in (int, float) for v in hidden.values()), name
 
 
+@pytest.mark.parametrize("name", ["peg", "usb", "power"])
+def test_insertion_succeeds_only_seated(name):
+    """The plug put by hand (no physics step) in its turned socket: centred and upright at full
+    depth, or off-centre by the clearance, is seated; further off than the clearance and the
+    walls' give, tilted 15 deg (as a plug dropped in leans) or short of insert_depth_m is not."""
+    import mujoco
+
+    env = tasks.make(name)
+    env.reset(seed=1)
+    task, socket = env.task, env.data.body("socket")
+    turn = socket.xmat.reshape(3, 3).copy()  # the socket's yaw
+    full_m = task.socket_depth_m - task.insert_depth_m - 0.005  # tip height, 5 mm past the mark
+
+    def seated(offset_m=0.0, tilt_deg=0.0, tip_m=full_m):
+        c, s = np.cos(np.radians(tilt_deg)), np.sin(np.radians(tilt_deg))
+        rot = turn @ np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])  # tilted about socket y
+        tip = socket.xpos + turn @ [offset_m, offset_m, 0] + [0, 0, tip_m - socket.xpos[2]]
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, rot.ravel())
+        env.set_free("plug", tip - rot @ [0, 0, task.tip_z], quat)
+        mujoco.mj_forward(env.model, env.data)
+        return task.success(env)
+
+    assert seated() and seated(offset_m=task.clearance_m)
+    assert not seated(offset_m=task.clearance_m + tasks.WALL_GIVE_M + 0.0005)
+    assert not seated(tilt_deg=15.0)
+    assert seated(tilt_deg=np.degrees(tasks.SEAT_TILT_RAD) - 0.5)
+    assert not seated(tip_m=task.socket_depth_m - task.insert_depth_m + 0.002)
+
+
 def _run_with_load(force_n, seed=0, steps=30):
     """Expert lift with a downward force_n pulling on the box; returns states and box heights."""
-    env = envs.make("lift")
+    env = tasks.make("lift")
     obs, _ = env.reset(seed=seed)
     env.data.xfrc_applied[env.model.body("obj").id, 2] = -force_n  # stays until the next reset
     policy = envs.expert_policy(env, blind=True)  # actions that ignore the load
@@ -946,7 +1069,7 @@ def test_small_certificate():
 def test_sort_texture_shows_in_touch_alone():
     """The same episode with each rib class: cameras and state are bit-identical (the texture
     changes no mechanics and no pixel), the imprints differ, and the expert reads the class."""
-    env = envs.make("sort")
+    env = tasks.make("sort")
     seen = []
     for kind, name in enumerate(env.task.classes):
         obs, _ = env.reset(seed=3)
@@ -974,8 +1097,8 @@ def test_ridge_probe_recovers_a_linear_target_and_not_noise():
 
 
 def test_parallel_collection_writes_the_serial_files(tmp_path):
-    serial = envs.collect("sort", 12, 5, str(tmp_path / "serial"))
-    parallel = envs.collect("sort", 12, 5, str(tmp_path / "parallel"), workers=2)
+    serial = tasks.collect("sort", 12, 5, str(tmp_path / "serial"))
+    parallel = tasks.collect("sort", 12, 5, str(tmp_path / "parallel"), workers=2)
     assert [os.path.basename(p) for p in parallel] == [os.path.basename(p) for p in serial]
     for a, b in zip(serial, parallel):
         za, zb = np.load(a), np.load(b)
@@ -994,20 +1117,20 @@ def test_collection_removes_a_killed_writes_temporary_file_but_not_a_running_one
     killed = tmp_path / f"sort_00008.npz.tmp{dead}"
     running.write_bytes(b"half")
     killed.write_bytes(b"half")
-    envs.collect("sort", 1, 5, str(tmp_path))
+    tasks.collect("sort", 1, 5, str(tmp_path))
     assert running.exists() and not killed.exists()
 
 
 def test_collect_writes_documented_keys(tmp_path):
-    paths = envs.collect("peg", 2, 0, str(tmp_path))
-    again = envs.collect("peg", 1, 0, str(tmp_path / "again"))
+    paths = tasks.collect("peg", 2, 0, str(tmp_path))
+    again = tasks.collect("peg", 1, 0, str(tmp_path / "again"))
     z = np.load(paths[0])
     t = len(z["action"])
     assert z["rgb"].shape == (t + 1, 32, 64, 3) and z["tactile"].shape == (t + 1, 32, 64, 3)
     assert z["state"].shape == (t + 1, 8) and z["action"].shape == (t, 8)
     assert z["normal_force"].shape == (t + 1, 2) and z["slip"].shape == (t + 1, 2)
     assert not z["action"][:, ~z["action_mask"]].any()
-    assert str(z["instruction"]) == envs.TASKS["peg"].instruction
+    assert str(z["instruction"]) == tasks.TASKS["peg"].instruction
     np.testing.assert_array_equal(z["rgb"], np.load(again[0])["rgb"])  # reproducible
 
 
@@ -1043,6 +1166,8 @@ def test_end_to_end_smoke(workdir):
     result = json.loads((run / "eval-peg-raw.json").read_text())
     assert result["trials"] == 1 and (run / "rollout-peg-raw.mp4").stat().st_size > 0
     assert (run / "rollout-peg-raw-contact.png").stat().st_size > 0  # with Phi-hat and bias
+    h, w = Config.preset("tiny").image_size
+    assert _png(run / "rollout-peg-raw-frame.png").shape == (2 * 4 * h, 2 * 4 * w, 3)  # 2 rows
 
 
 def test_resume_gives_the_same_losses(workdir):
@@ -1080,10 +1205,21 @@ def test_eval_without_checkpoint_says_what_to_run(workdir, capsys):
     assert "python train.py --tiny --tasks peg" in capsys.readouterr().err
 
 
+def test_eval_and_model_from_checkpoint_default_to_the_same_weights():
+    """One default, the raw weights every recorded result was evaluated with (README)."""
+    import inspect
+
+    import eval as evaluate
+    import train
+
+    default = inspect.signature(train.model_from_checkpoint).parameters["weights"].default
+    assert evaluate.parse_args([]).weights == default == train.DEFAULT_WEIGHTS == "raw"
+
+
 def test_paired_ablations_draw_the_same_batches_and_noise():
     import train
 
-    from tactile_wam import noise_streams
+    from train import noise_streams
 
     draws = {}
     for variant in ("rgb", "full"):
@@ -1130,7 +1266,7 @@ def _wan_ti2v_5b_shapes() -> dict:
 
 
 def test_init_from_matches_wan_keys_on_the_full_preset():
-    from tactile_wam import load_wan_backbone
+    from train import load_wan_backbone
 
     shapes = _wan_ti2v_5b_shapes()
     assert sum(math.prod(s) for s in shapes.values()) == 4_999_787_712
@@ -1143,10 +1279,11 @@ def test_init_from_matches_wan_keys_on_the_full_preset():
         load_wan_backbone(model, sd)
 
 
-def test_init_from_loads_the_backbone_only(workdir):
+def test_init_from_loads_the_backbone_only(workdir, capsys):
     import train
 
-    from tactile_wam import WAN_BACKBONE, load_wan_backbone
+    from tactile_wam import WAN_BACKBONE
+    from train import load_wan_backbone
 
     source = _perturb(TactileWAM(Config.preset("tiny")), seed=5)
     sd = {k: v for k, v in source.state_dict().items() if k.split(".")[0] in WAN_BACKBONE}
@@ -1159,19 +1296,23 @@ def test_init_from_loads_the_backbone_only(workdir):
     assert torch.equal(model.blocks[2].ffn[0].weight, source.blocks[2].ffn[0].weight)
     assert torch.equal(model.action_head[0].weight, before)  # new modules keep their init
     torch.save(sd, "wan.pt")
+    capsys.readouterr()
     train.main(TRAIN_SMALL + ["--steps", "1", "--lr", "1e-12", "--name", "init",
                               "--init-from", "wan.pt"])
+    # A Wan file's backbone learned Wan2.2's VAE latents, not the stand-in's: said once.
+    assert capsys.readouterr().out.count("latents come from the stand-in VAE, not from Wan2.2") == 1
     trained = _params("runs/init/ckpt.pt")
     torch.testing.assert_close(trained["blocks.2.ffn.0.weight"], sd["blocks.2.ffn.0.weight"])
 
 
-def test_init_from_a_run_starts_from_its_backbone_and_its_vae_only(workdir):
+def test_init_from_a_run_starts_from_its_backbone_and_its_vae_only(workdir, capsys):
     import train
 
     train.main(TRAIN_SMALL + ["--steps", "2", "--variant", "rgb", "--name", "video"])
     source = _params("runs/video/ckpt.pt")
     train.main(TRAIN_SMALL + ["--steps", "1", "--lr", "1e-12", "--variant", "naive",
                               "--name", "touch", "--init-from", "runs/video/ckpt.pt"])
+    assert "stand-in VAE" not in capsys.readouterr().out  # a run's VAE is this run's
     train.main(TRAIN_SMALL + ["--steps", "1", "--lr", "1e-12", "--variant", "naive",
                               "--name", "scratch"])
     fresh, tuned = _params("runs/scratch/ckpt.pt"), _params("runs/touch/ckpt.pt")
@@ -1223,7 +1364,7 @@ def test_touch_ablations_show_the_model_the_first_touch_or_the_resting_gel():
     from eval import WAMPolicy
 
     for task, holds in (("peg", True), ("lift", False)):  # the plug starts in hand, the box not
-        obs, _ = envs.make(task, rgb_size=(32, 64), tactile_size=(32, 64)).reset(seed=0)
+        obs, _ = tasks.make(task, rgb_size=(32, 64), tactile_size=(32, 64)).reset(seed=0)
         assert np.array_equal(obs["tactile"], envs.resting_tactile(32, 64)) != holds
     model = TactileWAM(Config.preset("tiny")).eval()
     frames = [np.full((32, 64, 3), t, np.uint8) for t in range(6)]
@@ -1350,7 +1491,7 @@ def test_two_processes_match_one(workdir, wrapper, port):
 SMALL = {"rgb_size": (16, 32), "tactile_size": (16, 32)}  # fast: check_env resets many times
 
 
-@pytest.mark.parametrize("name", sorted(envs.TASKS))
+@pytest.mark.parametrize("name", sorted(tasks.TASKS))
 def test_check_env_passes_without_warnings(name):
     import warnings
 
@@ -1361,7 +1502,7 @@ def test_check_env_passes_without_warnings(name):
         warnings.simplefilter("error")  # Gymnasium's checks warn rather than fail
         env = gymnasium.make(f"TactileWAM/{name}-v0", **SMALL)
         check_env(env.unwrapped)
-    assert type(env.unwrapped) is envs.TactileEnv and type(envs.make(name)) is envs.TactileEnv
+    assert type(env.unwrapped) is envs.TactileEnv and type(tasks.make(name)) is envs.TactileEnv
     assert env.observation_space["rgb"].shape == (16, 32, 3)
     assert env.action_space.shape == (7,) and env.action_space.dtype == np.float32
     assert env.metadata["render_fps"] == envs.CONTROL_HZ
@@ -1380,7 +1521,7 @@ def test_gymnasium_make_replays_a_seed_bit_for_bit():
         return out
 
     make = functools.partial(gymnasium.make, "TactileWAM/search-v0", **SMALL)  # camera noise
-    a, b, bare = episode(make(), 3), episode(make(), 3), episode(envs.make("search", **SMALL), 3)
+    a, b, bare = episode(make(), 3), episode(make(), 3), episode(tasks.make("search", **SMALL), 3)
     for (oa, ia), (ob, ib), (oc, ic) in zip(a, b, bare):
         for k in oa:
             np.testing.assert_array_equal(oa[k], ob[k])
@@ -1396,8 +1537,8 @@ def test_shared_gl_context_renders_what_mujocos_renderer_renders():
 
     # Two peg envs interleaved share a scene and context; search changes its lights per
     # episode; one env renders at another size.
-    made = [envs.make("peg"), envs.make("sort"), envs.make("peg", rgb_size=(48, 96)),
-            envs.make("search")]
+    made = [tasks.make("peg"), tasks.make("sort"), tasks.make("peg", rgb_size=(48, 96)),
+            tasks.make("search")]
     for i, env in enumerate(made):
         env.reset(seed=i)
     references = [mujoco.Renderer(env.model, env.rgb_size[0], env.rgb_size[1] // 2)
@@ -1417,7 +1558,7 @@ def test_shared_gl_context_renders_what_mujocos_renderer_renders():
 
 def test_search_expert_reads_no_edge_when_its_grasp_touched_nothing():
     # Executed-action noise can make the first grasp miss the box (seed 43's demos hit it).
-    env = envs.make("search", **SMALL)
+    env = tasks.make("search", **SMALL)
     env.reset(seed=0)
     assert not (env.depth_maps() > 0).any()  # open fingers above the line: nothing touched
     assert env.task.imprint_offset(env) == 0.0
@@ -1426,7 +1567,7 @@ def test_search_expert_reads_no_edge_when_its_grasp_touched_nothing():
 def test_bad_actions_name_what_was_expected_and_change_nothing():
     import gymnasium
 
-    for env in (envs.make("peg", **SMALL), gymnasium.make("TactileWAM/peg-v0", **SMALL)):
+    for env in (tasks.make("peg", **SMALL), gymnasium.make("TactileWAM/peg-v0", **SMALL)):
         env.reset(seed=0)
         qpos = env.unwrapped.data.qpos.copy()
         for action, message in ((np.array(list("abcdefg")), "dtype <U1"),
@@ -1446,7 +1587,7 @@ def _npz_arrays(path):
 
 
 def test_interrupted_collection_resumes_to_the_same_files(tmp_path, monkeypatch):
-    whole = envs.collect("peg", 3, 0, str(tmp_path / "whole"))
+    whole = tasks.collect("peg", 3, 0, str(tmp_path / "whole"))
     out = tmp_path / "cut"
     savez, calls = np.savez_compressed, []
 
@@ -1459,12 +1600,12 @@ def test_interrupted_collection_resumes_to_the_same_files(tmp_path, monkeypatch)
 
     monkeypatch.setattr(np, "savez_compressed", killed_on_the_second)
     with pytest.raises(KeyboardInterrupt):
-        envs.collect("peg", 3, 0, str(out))
+        tasks.collect("peg", 3, 0, str(out))
     monkeypatch.undo()
     assert sorted(os.listdir(out)) == ["peg_00000.npz"]  # no half-written episode
     (out / "peg_00001.npz.tmp999").write_bytes(b"left by a SIGKILL")
     first = (out / "peg_00000.npz").stat().st_mtime_ns
-    resumed = envs.collect("peg", 3, 0, str(out))
+    resumed = tasks.collect("peg", 3, 0, str(out))
     assert sorted(os.listdir(out)) == ["peg_00000.npz", "peg_00001.npz", "peg_00002.npz"]
     assert (out / "peg_00000.npz").stat().st_mtime_ns == first  # skipped, not redone
     for p, q in zip(whole, resumed):
@@ -1533,7 +1674,7 @@ def test_eval_refuses_a_checkpoint_of_another_task(workdir):
     assert os.listdir("runs/x") == ["ckpt.pt"]
 
 
-@pytest.mark.parametrize("name", sorted(envs.TASKS))
+@pytest.mark.parametrize("name", sorted(tasks.TASKS))
 def test_random_soak_has_no_bad_episodes(name):
     import bench
 
@@ -1585,7 +1726,7 @@ def test_contact_timeline_draws_what_was_recorded(tmp_path):
 
 def test_results_bars_show_wilson_intervals(tmp_path):
     import plots
-    from eval import wilson
+    from plots import wilson
 
     rows = [{"label": "full", "successes": 18, "trials": 50, "group": "peg"},
             {"label": "rgb", "successes": 50, "trials": 50, "group": "peg"},
@@ -1608,6 +1749,26 @@ def test_eval_of_the_expert_writes_a_contact_timeline(workdir):
 
     assert evaluate.main(["--task", "peg", "--policy", "expert", "--trials", "1"]) == 0
     _png(workdir / "runs" / "rollout-peg-expert-contact.png")
+    assert _png(workdir / "runs" / "rollout-peg-expert-frame.png").shape == (128, 512, 3)  # 1 row
+
+
+def test_attention_mask_figure_marks_the_cells_of_the_touch_bias(workdir):
+    import plots
+
+    with torch.device("meta"):
+        model, naive = (TactileWAM(Config.preset("tiny", variant=v)) for v in ("full", "naive"))
+    cells = plots.attention_cells(model)
+    bias = attn.bias_matrix(model.layout, torch.ones(1, model.cfg.blocks))[0]
+    assert cells["biased"].any() and np.array_equal(cells["biased"], (bias != 0).numpy())
+    assert np.array_equal(cells["allowed"], model.allowed.numpy())
+    assert (cells["allowed"] | ~cells["biased"]).all()  # the bias lands on readable logits
+    runs = model.layout.runs
+    assert [s for _, s in cells["runs"]] == [s for *_, s in runs]  # every token labelled
+    assert all(label.endswith(attn.GROUP_NAMES[g]) for (label, _), (g, *_) in
+               zip(cells["runs"], runs))
+    assert not plots.attention_cells(naive)["biased"].any()  # a variant without the bias
+    assert plots.main(["mask"]) == os.path.join("results", "attention-mask-tiny.png")
+    _png(workdir / "results" / "attention-mask-tiny.png")
 
 
 def test_the_blind_policy_is_the_expert_with_the_nominal_grasp():
@@ -1680,9 +1841,9 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
     assert row["seed"] == VALIDATION_SEED_BASE and {"offset", "tilt", "peak_force_n"} <= set(row)
     assert len(row["tcp"]) == len(row["obj"]) == 3 and 1 <= row["steps"] <= 200
     feats, *_ = bench.blind_rollouts("peg", 2, max_steps=2)
-    env = envs.make("peg")
+    env = tasks.make("peg")
     latents = bench.latent_features(feats, ckpt, env)
-    from tactile_wam import load_checkpoint, model_from_checkpoint
+    from train import load_checkpoint, model_from_checkpoint
 
     model = model_from_checkpoint(load_checkpoint(ckpt), "raw")
     frame = torch.from_numpy(env.reset(seed=bench.CERT_SEED + 1)[0]["tactile"])
@@ -1701,7 +1862,9 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
         assert moved["windows"] == fit["windows"] and moved["r2"] != fit["r2"], touch
     looks = reproduce.attention_mass(ckpt, episodes=2, windows=8)["layers"]
     assert len(looks) == model.cfg.depth  # each layer's shares are a whole softmax row's
-    assert all(abs(sum(row.values()) - 1) < 1e-4 and row["state"] > 0 for row in looks)
+    # Each share is rounded to 4 decimals: their sum is 1 within half a unit of each rounding.
+    assert all(abs(sum(row.values()) - 1) <= len(row) * 0.5e-4 + 1e-6 and row["state"] > 0
+               for row in looks)
 
 
 def test_report_keeps_the_control_task_out_of_the_suite(workdir):
@@ -1732,7 +1895,6 @@ def test_by_hidden_splits_each_run_by_the_hidden_values_of_its_seeds(workdir, mo
     """Successes per bin of |offset| and |tilt| on the evaluation seeds: each bin counts the
     trials whose hidden value falls in it, with the expert and its touch-blind twin run on the
     same seeds as reference rows (stood in for here: their episodes take a minute)."""
-    import envs
     import eval as evaluation
     import reproduce
 
@@ -1751,7 +1913,7 @@ def test_by_hidden_splits_each_run_by_the_hidden_values_of_its_seeds(workdir, mo
         with open(reproduce.ablation_path("peg", "full", 42, touch, "res"), "w") as f:
             json.dump({"results": [{"success": bool(x)} for x in got]}, f)
     res = reproduce.by_hidden("peg", "res", trials=6, bins=2)
-    env = envs.make("peg")
+    env = tasks.make("peg")
     offsets = []
     for i in range(6):
         env.reset(seed=evaluation.EVAL_SEED_BASE + i)
@@ -1805,10 +1967,11 @@ def test_touch_ablation_runs_only_rest_where_episodes_start_without_contact(work
     assert asked == ["rest"] and list(res) == [("lift", "naive")]
     (row,) = reproduce.touch_ablation_lines(res)[2:]
     assert row.startswith("| lift | naive | 42 | 1 of 3 | = rest | = rest | 3 (+66.7, ")
-    with open("eval.json", "w") as f:  # the checkpoint retrained since: its own evaluation
+    with open("eval.json", "w") as f:  # retrained since: rest ran on the record's model
         json.dump({"results": [{"success": True}] * 3}, f)
     res = reproduce.touch_ablation(opts)
-    assert res["lift", "naive"]["observed"][42].tolist() == [True] * 3 and len(asked) == 1
+    assert res["lift", "naive"]["observed"][42].tolist() == [False, True, False]
+    assert len(asked) == 1
 
     # Where the first touch is a grasp, --ablations picks which run; the rest show as not run.
     with open(reproduce.record_path("peg", "naive", 42, root="res"), "w") as f:
@@ -1821,6 +1984,51 @@ def test_touch_ablation_runs_only_rest_where_episodes_start_without_contact(work
     assert asked[1:] == ["frozen", "swapped"] and row.endswith(" | not run |")
     with pytest.raises(SystemExit):
         reproduce.options(["touch-ablation", "--ablations", "held"])
+
+
+def test_touch_ablations_of_a_retrain_pair_with_its_tracked_evaluation(workdir, monkeypatch):
+    """A checkpoint retrained since its record is another draw: its new ablations pair with its
+    own evaluation, copied beside them under the results, so a clone without runs/ pairs them
+    the same; without that copy they refuse, naming it, rather than pair with the record."""
+    import eval as evaluation
+    import reproduce
+
+    def fake_main(argv):
+        with open(argv[argv.index("--out") + 1], "w") as f:
+            json.dump({"results": [{"success": False}] * 3}, f)
+    monkeypatch.setattr(evaluation, "main", fake_main)
+    os.makedirs("res/runs")
+    os.makedirs("runs/r")
+    open("runs/r/ckpt.pt", "w").close()
+    with open("runs/r/eval.json", "w") as f:  # the retrain's evaluation, untracked
+        json.dump({"results": [{"success": True}] * 3}, f)
+    with open(reproduce.record_path("lift", "naive", 42, root="res"), "w") as f:
+        json.dump({"task": "lift", "variant": "naive", "seed": 42, "ckpt": "runs/r/ckpt.pt",
+                   "eval": [False, True, False]}, f)
+    reproduce.touch_ablation(reproduce.options(["touch-ablation", "--results", "res",
+                                                "--trials", "3"]))
+    os.remove("runs/r/eval.json")  # as in a clone
+    res = reproduce.load_touch_ablations("res", 3)
+    assert res["lift", "naive"]["observed"][42].tolist() == [True] * 3
+    os.remove(reproduce.ablation_path("lift", "naive", 42, "observed", "res"))
+    with pytest.raises(FileNotFoundError, match="lift-naive-s42-observed.json"):
+        reproduce.load_touch_ablations("res", 3)
+
+
+@pytest.mark.parametrize("steps", [[], ["--steps", "12000"]])
+def test_report_from_the_tracked_records_alone_is_the_committed_one(workdir, steps):
+    """Every figure of a RESULTS.md comes from the records under results/: a copy of them alone
+    (no runs/, as in a fresh clone) writes the committed report again, byte for byte."""
+    import shutil
+
+    import reproduce
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    shutil.copytree(os.path.join(here, "results"), "results",
+                    ignore=shutil.ignore_patterns("*.png"))
+    opts = reproduce.options(["report", *steps])
+    with open(os.path.join(here, opts.report_to)) as f:
+        assert reproduce.report(opts.results, opts.report_to) == f.read()
 
 
 def test_agreement_is_rewritten_when_the_ladder_grows(workdir, monkeypatch):
@@ -1880,13 +2088,13 @@ def test_reproduce_plan_puts_whole_ladders_first():
     assert {s for _, _, s in runs[:21]} == {42}  # a training seed at a time
 
 
-@pytest.mark.parametrize("name", sorted(envs.TASKS))
+@pytest.mark.parametrize("name", sorted(tasks.TASKS))
 def test_episodes_leave_a_learned_policy_time(name):
     """The expert succeeds with a third of the time limit to spare: a learned policy is a few
     steps slower, and sort's first 60-step limit (the expert took 56-58) failed every model."""
     import bench
 
-    env = envs.make(name)
+    env = tasks.make(name)
     for seed in range(3):
         success, steps, _ = bench.rollout(env, seed)
         assert success and steps <= env.max_steps / 1.3, (seed, steps, env.max_steps)

@@ -17,6 +17,7 @@ import math
 import os
 import pickle
 import time
+from dataclasses import asdict
 
 import numpy as np
 import torch
@@ -24,7 +25,7 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from tactile_wam import (VARIANTS, WAN_BACKBONE, Config, TactileWAM, normalize, tokenize, to_unit,
+from tactile_wam import (VARIANTS, WAN_BACKBONE, Config, TactileWAM, normalize, to_unit,
                          vae_input)
 
 SEED = 42
@@ -42,6 +43,15 @@ def log0(*args):
         print(*args, flush=True)
 
 # ----------------------------------------------------------------------------- batch contract
+
+
+def tokenize(texts: list, length: int) -> torch.Tensor:
+    """Instructions -> (B, length) int64 UTF-8 bytes, 0-padded; the text stand-in's tokens."""
+    out = torch.zeros(len(texts), length, dtype=torch.int64)
+    for i, text in enumerate(texts):
+        codes = list(text.encode("utf-8"))[:length]
+        out[i, : len(codes)] = torch.tensor(codes, dtype=torch.int64)
+    return out
 
 
 def batch_spec(cfg: Config) -> dict:
@@ -158,8 +168,8 @@ def load_checkpoint(path: str, cfg: Config | None = None) -> dict:
             raise ValueError(f"checkpoint {path} was trained with {key}={value!r}, an option "
                              f"tried and not adopted; load it at commit e5ff1a1")
     if cfg is not None:
-        diff = {k: (v, cfg.to_dict().get(k)) for k, v in ckpt["config"].items()
-                if cfg.to_dict().get(k) != v and k != "grad_checkpoint"}
+        diff = {k: (v, asdict(cfg).get(k)) for k, v in ckpt["config"].items()
+                if asdict(cfg).get(k) != v and k != "grad_checkpoint"}
         if diff:
             lines = ", ".join(f"{k}: checkpoint {a!r} vs requested {b!r}" for k, (a, b) in
                               diff.items())
@@ -375,7 +385,9 @@ def pretrain_vae(model: TactileWAM, episodes: list, steps: int, path: str, seed:
             idx = np.minimum(t + np.arange(clip), len(ep[key]) - 1)
             x = torch.from_numpy(np.moveaxis(ep[key][idx], -1, -3))
             frames.append(to_unit(x, cfg.image_size if key == "rgb" else cfg.tactile_size))
-        loss = vae.loss(vae_input(torch.stack(frames).to(model.device)))
+        x = vae_input(torch.stack(frames).to(model.device))
+        rec = vae.decode(vae.encode(x))
+        loss = F.mse_loss(rec, x) + F.l1_loss(rec, x)  # reconstruction, on [-1, 1] frames
         for group in opt.param_groups:
             group["lr"] = 2e-3 * 0.5 * (1 + math.cos(math.pi * step / steps))
         opt.zero_grad()
@@ -666,7 +678,8 @@ def main(argv=None):
 
     # 3. Normalisation (App. B) and the training windows with their latents.
     stats = fit_normalization(episodes)
-    model.set_normalization(stats)
+    for key, value in stats.items():  # the data's percentiles, kept in the checkpoint
+        getattr(model, key).copy_(torch.as_tensor(value, dtype=torch.float32))
     data = Windows(episodes, cfg, stats, cfg.text_len)
     data.encode_all(model)
 
@@ -704,14 +717,14 @@ def main(argv=None):
         if rank:
             return
         ckpt = {"model": model_sd, "ema": ema_sd, "optimizer": opt_sd,
-                "scheduler": sched.state_dict(), "step": step, "config": cfg.to_dict(),
+                "scheduler": sched.state_dict(), "step": step, "config": asdict(cfg),
                 "normalization": stats, "history": history,
                 "generators": {k: g.get_state() for k, g in streams.items()},
                 "tasks": tasks, "train_seeds": [int(e["seed"]) for e in episodes],
                 "args": vars(args), "final": final}
         save_atomic(ckpt, ckpt_path)
         with open(os.path.join(run_dir, "config.json"), "w") as f:
-            json.dump({"config": cfg.to_dict(), "args": vars(args)}, f, indent=2)
+            json.dump({"config": asdict(cfg), "args": vars(args)}, f, indent=2)
         if history:
             plot_losses(history, os.path.join(run_dir, "loss.png"))
 
