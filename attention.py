@@ -73,27 +73,21 @@ def token_layout(blocks: int, latents_per_block: int, video_tokens: int, tactile
     """The training sequence (clean blocks 0..C-1, noisy blocks 1..C), or with `now` = i the
     sampling sequence of block i (clean blocks 0..i-1, noisy block i). *_tokens: per frame."""
     lo, hi = (1, blocks) if now is None else (now, now)
-    clean_frames = torch.arange(0, (hi - 1) * latents_per_block + 1)
-    noisy_frames = torch.arange((lo - 1) * latents_per_block + 1, hi * latents_per_block + 1)
-    rows = [(VIDEO, True, clean_frames, video_tokens)]  # (group, clean, frames, per frame)
-    if tactile:
-        rows.append((TACTILE_HISTORY, True, clean_frames, tactile_tokens))
-    rows.append((VIDEO, False, noisy_frames, video_tokens))
-    if tactile:
-        rows.append((FUTURE_TACTILE, False, noisy_frames, tactile_tokens))
-    steps = torch.arange((lo - 1) * actions_per_block, hi * actions_per_block)
-    states = torch.arange(lo, hi + 1)
-    cols = []  # (group, block, clean, frame, patch) per row
-    for g, is_clean, frames, per in rows:
+    lpb, apb = latents_per_block, actions_per_block
+    clean = torch.arange(0, (hi - 1) * lpb + 1)  # latent frames of clean blocks 0..hi-1
+    noisy = torch.arange((lo - 1) * lpb + 1, hi * lpb + 1)  # and of noisy blocks lo..hi
+    runs = [(VIDEO, True, clean, video_tokens), (TACTILE_HISTORY, True, clean, tactile_tokens),
+            (VIDEO, False, noisy, video_tokens), (FUTURE_TACTILE, False, noisy, tactile_tokens)]
+    cols = []  # per run: (group, block, clean, frame, patch)
+    for g, is_clean, frames, per in runs if tactile else runs[0::2]:
         f = frames.repeat_interleave(per)
-        block = torch.where(f == 0, 0, (f - 1) // latents_per_block + 1)
-        cols.append((torch.full_like(f, g), block, torch.full(f.shape, is_clean), f,
-                     torch.arange(per).repeat(len(frames))))
-    noisy = torch.zeros(steps.shape, dtype=torch.bool)
-    cols.append((torch.full_like(steps, ACTION), steps // actions_per_block + 1, noisy, steps,
-                 torch.zeros_like(steps)))
-    cols.append((torch.full_like(states, STATE), states, noisy[:len(states)],
-                 torch.full_like(states, -1), torch.zeros_like(states)))
+        cols.append((torch.full_like(f, g), torch.where(f == 0, 0, (f - 1) // lpb + 1),
+                     torch.full(f.shape, is_clean), f, torch.arange(per).repeat(len(frames))))
+    steps, states = torch.arange((lo - 1) * apb, hi * apb), torch.arange(lo, hi + 1)
+    for g, block, frame in ((ACTION, steps // apb + 1, steps),
+                            (STATE, states, torch.full_like(states, -1))):
+        cols.append((torch.full_like(block, g), block, torch.zeros(block.shape, dtype=torch.bool),
+                     frame, torch.zeros_like(block)))
     return TokenLayout(*(torch.cat(c) for c in zip(*cols)))
 
 

@@ -183,7 +183,8 @@ def model_speed(args):
     each in a fresh process; prints medians over every round and the ratios."""
     import tempfile
 
-    from tactile_wam import Config, TactileWAM, count_parameters
+    from tactile_wam import Config, TactileWAM
+    from train import count_parameters
 
     t = time.perf_counter()
     with torch.device("meta"):

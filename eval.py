@@ -367,7 +367,7 @@ def run_trials(task: str, policy: str, trials: int, dim: bool, model=None, execu
     `parallel` environments run in lockstep; at each control step every model trial that must
     replan joins one batched model call. A finished trial's environment takes the next seed.
     Each trial keeps its own seed and noise whatever `parallel` is, and a batched call gives
-    each row bit for bit what it gives alone (`tactile_wam.Linear`, `without_onednn`), so every
+    each row bit for bit what it gives alone (`plan_together`), so every
     trial's outcome, forces and end pose equal those of running the trials one at a time
     (tested; 20 of 20 trained `lift` trials identical in every field).
 
@@ -453,11 +453,16 @@ def tile(rgb: np.ndarray, tactile: np.ndarray, predicted: tuple | None,
 # ----------------------------------------------------------------------------- parallel trials
 
 
+PLAN_ROWS = 16  # below 16 rows the CPU's GEMM takes kernels that round otherwise
+
+
 def plan_together(policies: list):
     """One batched model call per window length for every policy that must replan.
 
-    Each trial draws its noise from its own generator, so a trial plans exactly as it would
-    alone, whichever trials share its call.
+    A trial plans exactly as it would alone, whichever trials share its call: it draws its
+    noise from its own generator; a call of fewer than PLAN_ROWS rows is padded with copies of
+    its first row, so every matrix product has at least 16 rows; and oneDNN is off, whose
+    convolutions block by batch size (ATen's compute each sample on its own).
     """
     groups = {}
     for policy in policies:
@@ -465,11 +470,18 @@ def plan_together(policies: list):
         groups.setdefault(block, []).append((policy, ctx))
     for block, members in groups.items():
         first = members[0][0]
-        model = first.model
-        ctx = {k: torch.cat([c[k] for _, c in members]) for k in members[0][1]}
-        noise = [model.draw_noise(1, p.generator, blocks=1) for p, _ in members]
-        noise = {k: first.noise_scale * torch.cat([n[k] for n in noise]) for k in noise[0]}
-        out = model.sample(ctx, block, steps=first.steps, use_cache=first.use_cache, noise=noise)
+        ctxs = [c for _, c in members]
+        noises = [first.model.draw_noise(1, p.generator, blocks=1) for p, _ in members]
+        pad = PLAN_ROWS - len(members)
+        ctxs, noises = ctxs + ctxs[:1] * pad, noises + noises[:1] * pad
+        ctx = {k: torch.cat([c[k] for c in ctxs]) for k in ctxs[0]}
+        noise = {k: first.noise_scale * torch.cat([n[k] for n in noises]) for k in noises[0]}
+        onednn, torch.backends.mkldnn.enabled = torch.backends.mkldnn.enabled, False
+        try:
+            out = first.model.sample(ctx, block, steps=first.steps, use_cache=first.use_cache,
+                                     noise=noise)
+        finally:
+            torch.backends.mkldnn.enabled = onednn
         for row, (policy, c) in enumerate(members):
             policy.take(out, row, c)
 

@@ -9,13 +9,11 @@ decoded from predicted tactile latents it is supervised against the ground truth
 import torch
 import torch.nn.functional as F
 
-GREY_WEIGHTS = (0.299, 0.587, 0.114)
-
 
 def grey(img: torch.Tensor) -> torch.Tensor:
-    """(..., 3, H, W) RGB in [0, 1] -> (..., H, W) luminance."""
+    """(..., 3, H, W) RGB in [0, 1] -> (..., H, W) luminance (App. B's weights)."""
     r, g, b = img.unbind(dim=-3)
-    return GREY_WEIGHTS[0] * r + GREY_WEIGHTS[1] * g + GREY_WEIGHTS[2] * b
+    return 0.299 * r + 0.587 * g + 0.114 * b
 
 
 def _ddx(img: torch.Tensor) -> torch.Tensor:
@@ -40,11 +38,8 @@ def _phi_sensor(prev: torch.Tensor, cur: torch.Tensor, eps: float) -> torch.Tens
 
 
 def phi(prev: torch.Tensor, cur: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
-    """Phi on tactile mosaics (..., 3, H, W) in [0, 1], left half = left sensor -> (..., 6),
-    ordered as eq:appendix_proxy_order.
-
-    Each sensor is differentiated on its own half, so the seam between them adds nothing.
-    """
+    """Phi on tactile mosaics (..., 3, H, W) in [0, 1] -> (..., 6) in eq:appendix_proxy_order;
+    each sensor is differentiated on its own half, so the seam between them adds nothing."""
     if prev.shape != cur.shape or cur.shape[-3] != 3:
         raise ValueError(f"phi expects two (..., 3, H, W) mosaics, got {prev.shape=} {cur.shape=}")
     half = cur.shape[-1] // 2
@@ -55,11 +50,8 @@ def phi(prev: torch.Tensor, cur: torch.Tensor, eps: float = 1e-6) -> torch.Tenso
 
 
 def transition_proxy(frames: torch.Tensor, blocks: int) -> torch.Tensor:
-    """eq:appendix_proxy_sequence: Phi over consecutive frames, grouped by causal block.
-
-    frames: (B, 1 + blocks * n, 3, H, W), frame 0 the condition -> (B, blocks, n, 6), where block c
-    holds Phi(I_{u_c}, I_{u_c + 1}), ..., Phi(I_{u_c + n - 1}, I_{u_c + n}).
-    """
+    """eq:appendix_proxy_sequence: frames (B, 1 + C n, 3, H, W) -> (B, C, n, 6), block c
+    holding Phi(I_{u_c}, I_{u_c + 1}), ..., Phi(I_{u_c + n - 1}, I_{u_c + n})."""
     f = phi(frames[:, :-1], frames[:, 1:])  # (B, blocks * n, 6)
     return f.unflatten(1, (blocks, -1))
 
@@ -82,12 +74,9 @@ def predicted_proxy(vae, zt: torch.Tensor, x0_hat: torch.Tensor, blocks: int,
 
 def observed_proxy(frames: torch.Tensor, prev_frame: torch.Tensor, blocks: int,
                    frames_per_block: int) -> torch.Tensor:
-    """eq:observed_force: F_c^obs = Phi(I_{u_c - n}, I_{u_c}), one non-adjacent difference.
-
-    frames: (B, T, 3, H, W) observed frames with frame 0 at anchor u_1 = 0 and u_c = (c - 1) n,
-    n = frames_per_block; prev_frame: (B, 3, H, W), the frame n steps before frame 0.
-    Only the anchors are read, so T >= 1 + (blocks - 1) n suffices -> (B, blocks, 6).
-    """
+    """eq:observed_force: F_c^obs = Phi(I_{u_c - n}, I_{u_c}) -> (B, C, 6), from observed
+    frames (B, T, 3, H, W) with anchors u_c = (c - 1) n, n = frames_per_block (T >= 1 + (C - 1) n),
+    and prev_frame (B, 3, H, W), the frame n steps before frame 0."""
     n = frames_per_block
     anchors = frames[:, 0 : (blocks - 1) * n + 1 : n]  # (B, blocks, 3, H, W)
     earlier = torch.cat([prev_frame[:, None], anchors[:, :-1]], dim=1)
@@ -105,11 +94,8 @@ def touch_bias(f_obs: torch.Tensor, alpha: float, theta: float, temperature: flo
 def proxy_loss(f_hat: torch.Tensor, f_star: torch.Tensor,
                valid: torch.Tensor | None = None) -> torch.Tensor:
     """L_proxy = SmoothL1(F_hat, F*) on (B, C, n, 6) proxies; eq:force_loss weighs it by 0.05.
-
-    valid: optional bool (B, C, n), False for transitions into frames past an episode's end.
-    Each sample averages over its valid elements, then samples are averaged; with every
-    transition valid this is the mean over every element.
-    """
+    valid: None or bool (B, C, n), False for transitions into frames past an episode's end;
+    each sample averages over its valid elements, then samples are averaged."""
     err = F.smooth_l1_loss(f_hat, f_star, reduction="none").mean(-1)  # (B, C, n)
     valid = torch.ones_like(err) if valid is None else valid.to(err.dtype)
     per_sample = (err * valid).sum((1, 2)) / valid.sum((1, 2)).clamp(min=1)

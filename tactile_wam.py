@@ -6,7 +6,6 @@ data; x_s = (1 - s) x0 + s eps and the model predicts the velocity v = eps - x0 
 
 import math
 from collections import defaultdict
-from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -135,11 +134,9 @@ class Config:
 
 
 PRESETS = {
-    # 30 x 3072 Wan2.2-TI2V-5B backbone: 4,999,787,712 parameters, about 5.04 B with our
-    # tactile/action/state modules (test_full_preset_on_meta pins 4.8-5.3 B).
+    # Wan2.2-TI2V-5B's 4,999,787,712-parameter backbone, 5.04 B in all (test_full_preset_on_meta)
     "full": {},
-    # Every structural feature at widths that train on two CPU cores: 1.36 M parameters
-    # (test_tiny_preset_parameter_count).
+    # Every structural feature at widths that train on two CPU cores: 1.36 M parameters (tested)
     "tiny": dict(dim=128, depth=4, heads=4, ffn_dim=512, freq_dim=64, text_dim=32, text_len=32,
                  action_hidden=128, latent_channels=8, spatial_factor=8, vae_width=16,
                  image_size=(32, 64), tactile_size=(32, 64), blocks=2, latents_per_block=1,
@@ -237,8 +234,7 @@ class CausalVAE(nn.Module):
         """Eval mode, no gradient into the weights (inputs still get theirs); channels-last
         weights make the CPU's 3-D convolutions about 1.3x faster with the same results."""
         self.eval().requires_grad_(False).to(memory_format=torch.channels_last_3d)
-        for p in self.parameters():
-            p.grad = None  # stale pretraining gradients must not reach a global grad norm
+        self.zero_grad(set_to_none=True)  # stale pretraining gradients must not reach a grad norm
         return self
 
     def train(self, mode: bool = True):
@@ -256,10 +252,9 @@ class TextStandIn(nn.Module):
         self.embed = nn.Embedding(256, text_dim, padding_idx=0, _weight=torch.empty(256, text_dim))
         self.requires_grad_(False)
 
+    @torch.no_grad()
     def reset_parameters(self):
-        nn.init.uniform_(self.embed.weight, -3**0.5, 3**0.5)  # unit variance
-        with torch.no_grad():
-            self.embed.weight[0] = 0
+        self.embed.weight.uniform_(-3**0.5, 3**0.5)[0] = 0  # unit variance, padding at zero
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         return self.embed(tokens)  # (B, L, text_dim)
@@ -313,10 +308,9 @@ def euler_step(x: torch.Tensor, v: torch.Tensor, s: float, s_next: float) -> tor
 
 def weighted_mse(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor,
                  valid: torch.Tensor | None, blocks: int) -> torch.Tensor:
-    """eq:flow_matching with the scheduler's per-block weights (B, C): each sample averages its
-    weighted squared error over its own valid elements (valid: None or bool, broadcastable;
-    latents as (B, C L, z, h, w)), then samples are averaged, so the mean over equal
-    data-parallel shards is exactly the mean over the whole batch."""
+    """eq:flow_matching with the scheduler's per-block weights (B, C): each sample averages over
+    its valid elements (None, or bool broadcastable; latents as (B, C L, z, h, w)), then the
+    samples are averaged, so the mean over equal data-parallel shards is the whole batch's."""
     if pred.ndim == 5:  # latents (B, z, C L, h, w) -> (B, C L, z, h, w)
         pred, target = pred.transpose(1, 2), target.transpose(1, 2)
     err = (pred - target).pow(2)
@@ -340,11 +334,9 @@ def sinusoidal(t: torch.Tensor, dim: int) -> torch.Tensor:
 def rope_angles(layout: attn.TokenLayout, cfg: Config) -> torch.Tensor:
     """(N, head_dim / 2) rotation angles: 3-D RoPE for video, 1-D RoPE for everything else.
 
-    Clean and noisy copies of a frame share their positions (teacher forcing). The 1-D positions
-    share one time axis in units of latent frames x P, P = tactile patches per frame, so that
-    each block's touch, actions and state sit together: a tactile token at frame * P + patch,
-    the actions of a block spread over its frames, a block's state at its anchor frame.
-    """
+    Clean and noisy copies of a frame share positions. The 1-D axis counts latent frames x P
+    (P tactile patches a frame), so each block's touch, actions and state sit together: touch at
+    frame * P + patch, a block's actions spread over its frames, its state at its anchor."""
     def freqs(d):
         return 1.0 / torch.pow(10000, torch.arange(0, d, 2, dtype=torch.float64) / d)
 
@@ -353,8 +345,7 @@ def rope_angles(layout: attn.TokenLayout, cfg: Config) -> torch.Tensor:
     f_t, f_h, f_w, f_1d = freqs(head_dim - 2 * d_hw), freqs(d_hw), freqs(d_hw), freqs(head_dim)
     g, frame, patch = layout.group, layout.frame.double(), layout.patch.double()
     grid_w = cfg.latent_hw(cfg.image_size)[1] // 2
-    th, tw = cfg.latent_hw(cfg.tactile_size)
-    p, lpb = float(th * tw // 4), cfg.latents_per_block
+    p, lpb = math.prod(cfg.latent_hw(cfg.tactile_size)) / 4, cfg.latents_per_block
     row, col = torch.div(patch, grid_w, rounding_mode="floor"), patch % grid_w
     video = torch.cat([frame[:, None] * f_t, row[:, None] * f_h, col[:, None] * f_w], dim=1)
     pos = frame * p + patch  # tactile
@@ -377,39 +368,12 @@ def patchify(lat: torch.Tensor) -> torch.Tensor:
     return p.reshape(b, -1, 4 * z)
 
 
-def unpatchify(x: torch.Tensor, frames: int, grid: tuple) -> torch.Tensor:
+def unpatchify(x: torch.Tensor, grid: tuple) -> torch.Tensor:
     """(B, F * gh * gw, 4 z) -> (B, z, F, 2 gh, 2 gw), the inverse of patchify, in the order
     of Wan's unpatchify ('fhwpqrc -> cfphqwr'), so a Wan head checkpoint decodes correctly."""
-    b = x.shape[0]
+    b, frames = x.shape[0], x.shape[1] // (grid[0] * grid[1])
     x = x.view(b, frames, grid[0], grid[1], 2, 2, -1).permute(0, 6, 1, 2, 4, 3, 5)
     return x.reshape(b, -1, frames, 2 * grid[0], 2 * grid[1])
-
-
-GEMM_MIN_ROWS = 16  # below this many rows the CPU's GEMM takes kernels that round otherwise
-
-
-class Linear(nn.Linear):
-    """nn.Linear whose rows come out the same however many come with them: below 16 rows the
-    CPU's GEMM rounds otherwise, so one trial's few action rows are padded with zeros to give
-    what they give inside a batched evaluation call (with without_onednn)."""
-
-    def forward(self, x):
-        rows = math.prod(x.shape[:-1])
-        if x.device.type != "cpu" or rows >= GEMM_MIN_ROWS or rows == 0:
-            return super().forward(x)
-        padded = F.pad(x.reshape(rows, x.shape[-1]), (0, 0, 0, GEMM_MIN_ROWS - rows))
-        return super().forward(padded)[:rows].reshape(*x.shape[:-1], self.out_features)
-
-
-@contextmanager
-def without_onednn():
-    """CPU convolutions through ATen's kernels, which compute each sample on its own; oneDNN's
-    block by batch size, so a batched evaluation call would round otherwise than one trial."""
-    was, torch.backends.mkldnn.enabled = torch.backends.mkldnn.enabled, False
-    try:
-        yield
-    finally:
-        torch.backends.mkldnn.enabled = was
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -421,7 +385,7 @@ class Attention(nn.Module):
 
     def __init__(self, dim: int, heads: int, eps: float):
         super().__init__()
-        self.q, self.k, self.v, self.o = (Linear(dim, dim) for _ in range(4))
+        self.q, self.k, self.v, self.o = (nn.Linear(dim, dim) for _ in range(4))
         self.norm_q, self.norm_k = nn.RMSNorm(dim, eps), nn.RMSNorm(dim, eps)
         self.heads = heads
 
@@ -443,7 +407,7 @@ class Attention(nn.Module):
         if cache is not None:
             k, v = torch.cat([cache[0], k], dim=2), torch.cat([cache[1], v], dim=2)
         out = F.scaled_dot_product_attention(q, k, v) if mask is None else attn.attend(
-            q, k, v, mask, backend)
+            q, k, v, mask, backend)  # no mask: cross-attention to the text
         return self.o(out.transpose(1, 2).flatten(2)), kv
 
 
@@ -458,14 +422,13 @@ class WanBlock(nn.Module):
         self.norm3 = nn.LayerNorm(d, eps=cfg.eps)
         self.cross_attn = Attention(d, cfg.heads, cfg.eps)
         self.norm2 = nn.LayerNorm(d, eps=cfg.eps, elementwise_affine=False)
-        self.ffn = nn.Sequential(Linear(d, cfg.ffn_dim), nn.GELU(approximate="tanh"),
-                                 Linear(cfg.ffn_dim, d))
+        self.ffn = nn.Sequential(nn.Linear(d, cfg.ffn_dim), nn.GELU(approximate="tanh"),
+                                 nn.Linear(cfg.ffn_dim, d))
         self.modulation = nn.Parameter(torch.zeros(1, 6, d))
         self.backend = cfg.attention
 
     def forward(self, x, e, text, rope, mask, cache=None):
-        """x: (B, N, D); e: (B, N, 6, D) projected per-token time; text: the text context
-        (B, L, D), or this layer's cross-attention (k, v) of it; returns (x, (k, v))."""
+        """x: (B, N, D); e: (B, N, 6, D) per-token time; text: (B, L, D) or its (k, v)."""
         # Inside forward, so FSDP has gathered this block's weights.
         text_kv = self.cross_attn.keys_values(text) if torch.is_tensor(text) else text
         shift1, scale1, gate1, shift2, scale2, gate2 = (self.modulation[:, None] + e).unbind(2)
@@ -483,7 +446,7 @@ class Head(nn.Module):
     def __init__(self, dim: int, out: int, eps: float):
         super().__init__()
         self.norm = nn.LayerNorm(dim, eps=eps, elementwise_affine=False)
-        self.head = Linear(dim, out)
+        self.head = nn.Linear(dim, out)
         self.modulation = nn.Parameter(torch.zeros(1, 2, dim))
 
     def forward(self, x, e0):
@@ -511,22 +474,23 @@ class TactileWAM(nn.Module):
         d, z, parts = cfg.dim, cfg.latent_channels, cfg.parts
         # Wan2.2 backbone, named as its state dict so a real checkpoint loads without a key map.
         self.patch_embedding = nn.Conv3d(z, d, (1, 2, 2), stride=(1, 2, 2))
-        self.text_embedding = nn.Sequential(Linear(cfg.text_dim, d),
-                                            nn.GELU(approximate="tanh"), Linear(d, d))
-        self.time_embedding = nn.Sequential(Linear(cfg.freq_dim, d), nn.SiLU(), Linear(d, d))
-        self.time_projection = nn.Sequential(nn.SiLU(), Linear(d, 6 * d))
+        self.text_embedding = nn.Sequential(nn.Linear(cfg.text_dim, d),
+                                            nn.GELU(approximate="tanh"), nn.Linear(d, d))
+        self.time_embedding = nn.Sequential(nn.Linear(cfg.freq_dim, d), nn.SiLU(), nn.Linear(d, d))
+        self.time_projection = nn.Sequential(nn.SiLU(), nn.Linear(d, 6 * d))
         self.blocks = nn.ModuleList(WanBlock(cfg) for _ in range(cfg.depth))
         self.head = Head(d, z * 4, cfg.eps)
         # New modules: touch, action and state tokenisers and heads (App. B).
         if parts.tactile:
-            self.tactile_embedding = Linear(4 * z, d)
+            self.tactile_embedding = nn.Linear(4 * z, d)
             self.tactile_modality = nn.Parameter(torch.zeros(d))
-            self.tactile_head = Linear(d, 4 * z)
-        self.action_embedding = Linear(cfg.action_dim, d)
-        self.action_time = nn.Sequential(Linear(2 * d, d), nn.SiLU(), Linear(d, d))
-        self.action_head = nn.Sequential(Linear(d, cfg.action_hidden), nn.ReLU(),
-                                         Linear(cfg.action_hidden, cfg.action_dim))
-        self.state_embedding = nn.Sequential(Linear(cfg.action_dim, d), nn.SiLU(), Linear(d, d))
+            self.tactile_head = nn.Linear(d, 4 * z)
+        self.action_embedding = nn.Linear(cfg.action_dim, d)
+        self.action_time = nn.Sequential(nn.Linear(2 * d, d), nn.SiLU(), nn.Linear(d, d))
+        self.action_head = nn.Sequential(nn.Linear(d, cfg.action_hidden), nn.ReLU(),
+                                         nn.Linear(cfg.action_hidden, cfg.action_dim))
+        self.state_embedding = nn.Sequential(nn.Linear(cfg.action_dim, d), nn.SiLU(),
+                                             nn.Linear(d, d))
         # Frozen stand-ins for the Wan VAE and UMT5.
         self.vae = CausalVAE(z, cfg.spatial_factor, cfg.vae_width)
         self.text_encoder = TextStandIn(cfg.text_dim)
@@ -572,10 +536,8 @@ class TactileWAM(nn.Module):
                                    math.prod(self.tactile_grid), cfg.actions_per_block,
                                    cfg.parts.tactile, now)
         angles = rope_angles(layout, cfg)
-        rope = torch.stack([angles.cos(), angles.sin()])
-        return layout, attn.build_mask(layout, cfg.parts.videoclean), rope
-
-    # ------------------------------------------------------------------ tokens and backbone
+        return layout, attn.build_mask(layout, cfg.parts.videoclean), torch.stack(
+            [angles.cos(), angles.sin()])
 
     def embed_action(self, a: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """eq:appendix_action_projection: actions (B, K, D_a), levels (B, K) -> (B, K, D)."""
@@ -612,17 +574,14 @@ class TactileWAM(nn.Module):
         return x, e0, kvs
 
     def velocities(self, x: torch.Tensor, e0: torch.Tensor, layout: attn.TokenLayout) -> dict:
-        """Heads on the noisy tokens: video and touch latents (B, z, F, h, w), actions (B, K, D_a).
-        Only video has Wan's modulated head; App. B gives the touch and action heads as plain
-        layers on the block output (eq:appendix_action_head), as DreamZero's action decoder."""
+        """Heads on the noisy tokens -> video, touch latents (B, z, F, h, w), actions (B, K, D_a).
+        Touch and action heads are plain layers on the block output (App. B), as DreamZero's."""
         video = layout.span(attn.VIDEO, False)
-        frames = (video.stop - video.start) // math.prod(self.video_grid)
-        out = {"video": unpatchify(self.head(x[:, video], e0[:, video]), frames, self.video_grid)}
+        out = {"video": unpatchify(self.head(x[:, video], e0[:, video]), self.video_grid),
+               "action": self.action_head(x[:, layout.span(attn.ACTION, False)])}
         if self.cfg.parts.tactile:
-            touch = layout.span(attn.FUTURE_TACTILE, False)
-            frames = (touch.stop - touch.start) // math.prod(self.tactile_grid)
-            out["tactile"] = unpatchify(self.tactile_head(x[:, touch]), frames, self.tactile_grid)
-        out["action"] = self.action_head(x[:, layout.span(attn.ACTION, False)])
+            touch = self.tactile_head(x[:, layout.span(attn.FUTURE_TACTILE, False)])
+            out["tactile"] = unpatchify(touch, self.tactile_grid)
         return out
 
     def denoise(self, layout, inputs, t, text, rope, mask, caches=None) -> dict:
@@ -638,8 +597,6 @@ class TactileWAM(nn.Module):
         """Each layer's cross-attention (k, v) of the text, computed once for all Euler steps."""
         context = self.text_context(tokens)
         return [block.cross_attn.keys_values(context) for block in self.blocks]
-
-    # ------------------------------------------------------------------ touch
 
     @torch.no_grad()
     def encode(self, frames: torch.Tensor, size: tuple) -> tuple:
@@ -668,8 +625,6 @@ class TactileWAM(nn.Module):
             return mask
         return mask + attn.bias_matrix(layout, bias)[:, None]
 
-    # ------------------------------------------------------------------ training
-
     def forward(self, batch: dict, generator=None, noise: dict | None = None) -> tuple:
         """forward(batch) -> (loss, logs), so DDP and FSDP wrappers see the training call."""
         return self.loss(batch, generator, noise)
@@ -683,13 +638,11 @@ class TactileWAM(nn.Module):
         lat = (batch_size, cfg.latent_channels, c * cfg.latents_per_block)
         noise = {} if blocks else {"level": torch.randint(
             0, cfg.train_levels, (batch_size, cfg.blocks), generator=streams["level"])}
-        noise["video"] = torch.randn(*lat, *cfg.latent_hw(cfg.image_size),
-                                     generator=streams["video"])
-        noise["action"] = torch.randn(batch_size, c * cfg.actions_per_block, cfg.action_dim,
-                                      generator=streams["action"])
-        if cfg.parts.tactile:
-            noise["tactile"] = torch.randn(*lat, *cfg.latent_hw(cfg.tactile_size),
-                                           generator=streams["tactile"])
+        shapes = {"video": (*lat, *cfg.latent_hw(cfg.image_size)),
+                  "action": (batch_size, c * cfg.actions_per_block, cfg.action_dim),
+                  "tactile": (*lat, *cfg.latent_hw(cfg.tactile_size))}
+        for key in shapes if cfg.parts.tactile else ("video", "action"):
+            noise[key] = torch.randn(shapes[key], generator=streams[key])
         return noise
 
     def loss(self, batch: dict, generator=None, noise: dict | None = None) -> tuple:
@@ -733,11 +686,9 @@ class TactileWAM(nn.Module):
             f_hat = proxy.predicted_proxy(self.vae, zt, x0_hat, c, lpb)
             losses["proxy"] = proxy.proxy_loss(f_hat, touch["tactile_proxy"],
                                                frame_valid[:, 1:].unflatten(1, (c, -1)))
-        total = losses["video"] + losses["action"]
-        if parts.tactile:
-            total = total + cfg.lambda_tactile * losses["tactile"]
-        if parts.proxy_loss:
-            total = total + cfg.lambda_proxy * losses["proxy"]
+        lambdas = {"video": 1, "action": 1, "tactile": cfg.lambda_tactile,
+                   "proxy": cfg.lambda_proxy}
+        total = sum(lambdas[k] * x for k, x in losses.items())  # eq:total_loss
         return total, {"loss": total.item(), **{k: x.item() for k, x in losses.items()}}
 
     def latents(self, batch: dict, key: str) -> torch.Tensor:
@@ -748,10 +699,7 @@ class TactileWAM(nn.Module):
                             else self.cfg.tactile_size)[0]
         return z.to(self.device)
 
-    # ------------------------------------------------------------------ inference
-
     @torch.no_grad()
-    @without_onednn()
     def sample(self, obs: dict, block: int = 1, steps: int | None = None, use_cache: bool = True,
                generator: torch.Generator | None = None, noise: dict | None = None) -> dict:
         """Predict block `block` (1..C) from the clean past by Euler steps on the flow ODE.
@@ -772,8 +720,7 @@ class TactileWAM(nn.Module):
             self.sampling[block] = self.sequence(now=block)
         layout, allowed, rope = self.sampling[block]
         rope, n = rope.to(dev), int(layout.clean.sum())  # the first n tokens are the clean past
-        zv, _ = self.encode(obs["video"], cfg.image_size)
-        b = zv.shape[0]
+        zv, b = self.encode(obs["video"], cfg.image_size)[0], obs["video"].shape[0]
         x = {k: v.to(dev) for k, v in (noise or self.draw_noise(b, generator, 1)).items()}
         clean, bias = {"clean_video": zv}, torch.zeros(b, cfg.blocks, device=dev)
         if parts.tactile:
@@ -789,8 +736,7 @@ class TactileWAM(nn.Module):
         sigmas = self.schedule.inference_sigmas(steps or cfg.sample_steps).tolist()
         for s, s_next in zip(sigmas[:-1], sigmas[1:]):
             level = torch.full((b, cfg.blocks), s * cfg.train_levels, device=dev)
-            noisy = {"video": x["video"], "tactile": x.get("tactile"), "action": x["action"],
-                     "state": state[:, None]}
+            noisy = {**x, "state": state[:, None]}  # video, action and touch at level s
             if use_cache:
                 v = self.denoise(now, noisy, now.levels(level), text_kv, rope[:, n:],
                                  mask[:, :, n:], caches)
@@ -801,9 +747,3 @@ class TactileWAM(nn.Module):
         return {"video": x["video"], "tactile": x.get("tactile"),
                 "action_normalized": x["action"], "bias": bias[:, block - 1],
                 "action": unnormalize(x["action"], self.action_q01, self.action_q99)}
-
-
-def count_parameters(model: nn.Module, backbone_only: bool = False) -> int:
-    """Parameters of the model (backbone_only: the Wan2.2 part, 4,999,787,712 in `full`)."""
-    return sum(p.numel() for k, p in model.named_parameters()
-               if not backbone_only or k.split(".")[0] in WAN_BACKBONE)

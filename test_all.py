@@ -15,9 +15,9 @@ import envs
 import proxy
 import tasks
 from tactile_wam import (PRESETS, VARIANTS, CausalVAE, Config, FlowSchedule, TactileWAM,
-                         count_parameters, euler_step, interpolate, mosaic, normalize, patchify,
+                         euler_step, interpolate, mosaic, normalize, patchify,
                          predict_x0, rope_angles, unnormalize, unpatchify, velocity_target)
-from train import check_batch, example_batch
+from train import check_batch, count_parameters, example_batch
 
 # ----------------------------------------------------------------------------- proxy Phi
 
@@ -225,7 +225,7 @@ def test_patch_order_is_wans():
     lat = torch.randn(2, 5, 3, 4, 6)
     tokens = patchify(lat)
     assert tokens.shape == (2, 3 * 2 * 3, 20)
-    torch.testing.assert_close(unpatchify(tokens, 3, (2, 3)), lat, rtol=0, atol=0)
+    torch.testing.assert_close(unpatchify(tokens, (2, 3)), lat, rtol=0, atol=0)
     # Wan: value (q * 2 + r) * z + c of token (f, h, w) is channel c at pixel (2h + q, 2w + r).
     f, h, w, q, r, c = 1, 1, 2, 1, 0, 3
     token = (f * 2 + h) * 3 + w

@@ -212,6 +212,12 @@ def read_state_dict(path: str) -> dict:
     return sd
 
 
+def count_parameters(model: torch.nn.Module, backbone_only: bool = False) -> int:
+    """Parameters of the model (backbone_only: the Wan2.2 part, 4,999,787,712 in `full`)."""
+    return sum(p.numel() for k, p in model.named_parameters()
+               if not backbone_only or k.split(".")[0] in WAN_BACKBONE)
+
+
 def load_wan_backbone(model: TactileWAM, state_dict: dict) -> tuple:
     """Load a Wan2.2-TI2V-5B `WanModel` state dict into the backbone (our names are Wan's).
 
