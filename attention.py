@@ -92,7 +92,7 @@ def token_layout(blocks: int, latents_per_block: int, video_tokens: int, tactile
 
 
 def build_mask(layout: TokenLayout, videoclean: bool) -> torch.Tensor:
-    """M^causal, and with `videoclean` also eq:videoclean: the boolean allowed-matrix
+    """M^causal, and with `videoclean` eq:videoclean (eq:appendix_videoclean): the allowed-matrix
     (N_query, N_key), True where query q may read key k (the table in the module docstring)."""
     g, b, c = layout.group, layout.block, layout.clean
     gq, gk, bq, bk, cq, ck = g[:, None], g[None, :], b[:, None], b[None, :], c[:, None], c[None, :]

@@ -74,7 +74,7 @@ def predicted_proxy(vae, zt: torch.Tensor, x0_hat: torch.Tensor, blocks: int,
 
 def observed_proxy(frames: torch.Tensor, prev_frame: torch.Tensor, blocks: int,
                    frames_per_block: int) -> torch.Tensor:
-    """eq:observed_force: F_c^obs = Phi(I_{u_c - n}, I_{u_c}) -> (B, C, 6), from observed
+    """eq:observed_force (eq:appendix_observed_proxy): Phi(I_{u_c - n}, I_{u_c}) -> (B, C, 6) from
     frames (B, T, 3, H, W) with anchors u_c = (c - 1) n, n = frames_per_block (T >= 1 + (C - 1) n),
     and prev_frame (B, 3, H, W), the frame n steps before frame 0."""
     n = frames_per_block

@@ -630,9 +630,9 @@ class TactileWAM(nn.Module):
         return self.loss(batch, generator, noise)
 
     def draw_noise(self, batch_size: int, generator=None, blocks: int | None = None) -> dict:
-        """A loss call's draws (CPU): a level per block, noise of video, action and touch (only
-        noise of `blocks` blocks for sampling). generator: one, or train.noise_streams(); drawn
-        apart from loss() so that data-parallel ranks can slice the global batch's draws."""
+        """eq:appendix_flow_training's draws (CPU): a level per block, noise of video, action,
+        touch (noise only, of `blocks` blocks, to sample). generator: one or train.noise_streams();
+        drawn apart from loss() so that data-parallel ranks can slice the global batch's draws."""
         cfg, c = self.cfg, blocks or self.cfg.blocks
         streams = generator if isinstance(generator, dict) else defaultdict(lambda: generator)
         lat = (batch_size, cfg.latent_channels, c * cfg.latents_per_block)
@@ -646,8 +646,8 @@ class TactileWAM(nn.Module):
         return noise
 
     def loss(self, batch: dict, generator=None, noise: dict | None = None) -> tuple:
-        """eq:total_loss on a batch (its keys and shapes: train.batch_spec) -> (loss, logs of each
-        term): flow matching of video, action and touch, and the proxy loss."""
+        """eq:total_loss (eq:appendix_model_objective) on a batch, keys as train.batch_spec ->
+        (loss, logs of each term): flow matching of video, action and touch, the proxy loss."""
         cfg, parts, dev = self.cfg, self.cfg.parts, self.device
         b, c, lpb = batch["video"].shape[0], cfg.blocks, cfg.latents_per_block
         noise = {k: v.to(dev) for k, v in (noise or self.draw_noise(b, generator)).items()}

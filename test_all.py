@@ -101,6 +101,9 @@ def test_touch_bias_formula():
     expected = torch.tensor([min(2 * np.tanh((5 - 1) / 2), 1.5), 0.0, 1.5])
     torch.testing.assert_close(b, expected.float())
     assert not proxy.touch_bias(f.requires_grad_(), 1.0, 0.0, 1.0, 1.0).requires_grad
+    # Between zero and the clip, where tanh bends: ||F|| - theta = T / 2 gives 2 tanh(0.5).
+    half = proxy.touch_bias(torch.tensor([[2.0, 0, 0, 0, 0, 0]]), 2.0, 1.0, 2.0, 1.5)
+    assert half.item() == pytest.approx(2 * math.tanh(0.5)) and half.item() < 1.0
 
 
 def test_proxy_tensors_have_paper_shapes():
@@ -615,6 +618,33 @@ def test_tactile_and_action_heads_read_the_block_output():
     b = model.loss(batch, noise=_fixed_noise(model))[1]
     assert a["video"] != b["video"]
     assert a["tactile"] == b["tactile"] and a["action"] == b["action"]
+
+
+def test_each_block_of_a_sample_is_noised_at_its_own_level():
+    cfg = Config.preset("tiny", blocks=3)
+    model = _perturb(TactileWAM(cfg))
+    levels = model.draw_noise(256, torch.Generator().manual_seed(0))["level"]  # (B, C)
+    assert levels.shape == (256, 3) and (levels[:, 0] != levels[:, 1]).float().mean() > 0.9
+    noise = _fixed_noise(model)
+    noise["level"] = torch.tensor([[0, 500, 999], [999, 0, 500]])
+    seen, original = [], model.denoise
+
+    def spy(layout, inputs, *args):
+        seen.append(inputs)
+        return original(layout, inputs, *args)
+
+    model.denoise = spy
+    batch = example_batch(cfg)
+    model.loss(batch, noise=noise)
+    zv = model.encode(batch["video"], cfg.image_size)[0][:, :, 1:]
+    sigma = model.schedule.sigmas[noise["level"]]  # (B, C); one latent frame a block
+    k = cfg.actions_per_block
+    for c in range(cfg.blocks):
+        s, f, a = sigma[:, c], slice(c, c + 1), slice(c * k, (c + 1) * k)
+        want = interpolate(zv[:, :, f], noise["video"][:, :, f], s.view(-1, 1, 1, 1, 1))
+        torch.testing.assert_close(seen[0]["video"][:, :, f], want)
+        want = interpolate(batch["action"][:, a], noise["action"][:, a], s.view(-1, 1, 1))
+        torch.testing.assert_close(seen[0]["action"][:, a], want)
 
 
 def test_state_tokens_take_their_blocks_action_level():

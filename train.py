@@ -771,8 +771,8 @@ def main(argv=None):
             history.append(row)
             log_file.write(json.dumps(row) + "\n")
             log_file.flush()
-            bar.set_postfix_str(f"loss {logs['loss']:.4f} | video {logs['video']:.4f} | "
-                                f"touch {logs.get('tactile', 0.0):.4f} | action {logs['action']:.4f} | "
+            bar.set_postfix_str(f"loss {logs['loss']:.4f} | video {logs['video']:.4f} | touch "
+                                f"{logs.get('tactile', 0):.4f} | action {logs['action']:.4f} | "
                                 f"{1000 * dt:.0f} ms/it")
         if step % args.ckpt_every == 0:
             save()
