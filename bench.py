@@ -1,7 +1,7 @@
 """Speeds, tables and pictures on this machine: prints medians and ratios, asserts nothing.
 
     python bench.py                            # = model: train step and policy calls, each
-    python bench.py model --rounds 5           #   against d0995ee (and d08e8ba) side by side
+    python bench.py model --rounds 5           #   against e5ff1a1 (and d0995ee) side by side
     python bench.py table  [--seeds 50]        # expert / tactile-blind success per task
     python bench.py env-speed [--steps 300]    # control steps/s, tiny and 320x160
     python bench.py eval-speed [--ckpt C] [--trials 50]   # closed-loop trials: workers against
@@ -34,8 +34,8 @@ PAPER_SIZE = (160, 320)  # (H, W) of the paper's video frames and tactile mosaic
 RUNAWAY_N = 200.0  # a pad force above this at a control step counts as a runaway contact
 
 
-BASELINE = "d0995ee"  # the model code before issue 9's speed work (losses as now)
-REFERENCE = "d08e8ba"  # the commit issue 9 measured (older losses), for reference
+BASELINE = "e5ff1a1"  # the model code before the core was rewritten (losses as now)
+REFERENCE = "d0995ee"  # before the speed work of issue 9 (losses as now), for reference
 CODE_FILES = ("tactile_wam.py", "attention.py", "proxy.py", "train.py")
 # Evaluation before the worker processes, the shared renderers and llvmpipe's threads off.
 EVAL_BASELINE = "87af785"
@@ -85,8 +85,11 @@ def checkout(commit: str, root: str, files=CODE_FILES) -> str:
 def tiny_setup(variant: str, batch_size: int):
     """Model, batch with precomputed latents and fixed noise, as train.py sees them."""
     from tactile_wam import Config, TactileWAM
-    from train import example_batch
 
+    try:
+        from train import example_batch
+    except ImportError:  # before the batch contract moved to train.py
+        from tactile_wam import example_batch
     torch.manual_seed(0)
     cfg = Config.preset("tiny", variant=variant)
     model = TactileWAM(cfg)
@@ -197,7 +200,7 @@ def model_speed(args):
     here, tmp = os.path.dirname(os.path.abspath(__file__)), tempfile.mkdtemp()
     codes = {"now": here, BASELINE: checkout(BASELINE, tmp), REFERENCE: checkout(REFERENCE, tmp)}
     arms = [("step", c, 1, "full") for c in codes] + [("step", "now", 2, "full")] + \
-        [("step", c, 1, "rgb") for c in ("now", BASELINE)] + \
+        [("step", c, 1, v) for v in ("naive", "rgb") for c in ("now", BASELINE)] + \
         [(w, c, 1, "full") for w in ("policy-cached", "policy-plain") for c in ("now", BASELINE)]
     results = {arm: [] for arm in arms}
     for _ in range(args.rounds):
@@ -207,7 +210,7 @@ def model_speed(args):
     ms = {arm: statistics.median(t for r in rs for t in r["ms"]) for arm, rs in results.items()}
     fp32, bf16 = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
     print(f"matmul 2048^3 on 2 threads: fp32 {fp32 / 1e9:.0f} GFLOP/s, bf16 {bf16 / 1e9:.0f}")
-    for variant in ("full", "rgb"):
+    for variant in ("full", "naive", "rgb"):
         base = ms["step", BASELINE, 1, variant]
         ref = ms.get(("step", REFERENCE, 1, variant))
         for code in codes:

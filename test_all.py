@@ -1,6 +1,7 @@
 """Tests: exact properties of the paper's formulas, masks and invariances, on the CPU in seconds."""
 
 import functools
+import hashlib
 import json
 import math
 import os
@@ -778,6 +779,16 @@ def test_losses_and_samples_are_those_of_e5ff1a1(variant):
                "text_tokens": batch["text_tokens"]}
         out = model.sample(obs, block, steps=3, generator=torch.Generator().manual_seed(1))
         assert out["action_normalized"].sum().item() == pytest.approx(total, rel=1e-5)
+
+
+@pytest.mark.parametrize("variant, digest", [
+    ("full", "e8896741b46f18a54c1469315090be22081d0b0b"),
+    ("rgb", "837838d386f9f1d9330e08f9d80ea59d7f4573ab")])
+def test_checkpoint_keys_are_those_of_e5ff1a1(variant, digest):
+    # SHA-1 of the state dict's names and shapes, in order, as the model of e5ff1a1 made them.
+    sd = TactileWAM(Config.preset("tiny", variant=variant)).state_dict()
+    text = ";".join(f"{k}:{tuple(v.shape)}" for k, v in sd.items())
+    assert hashlib.sha1(text.encode()).hexdigest() == digest
 
 
 def test_precomputed_touch_targets_give_the_same_loss():
