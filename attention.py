@@ -6,9 +6,10 @@ observed past) and noisy copies of blocks 1..C, each grouped by modality and ord
 
     [clean video] [clean touch] | [noisy video] [noisy touch] [action] [state]
 
-The clean part comes first, so at inference the past is a prefix whose keys and values are
-cached; attention with a mask and per-token RoPE does not see the order (paper App. B).
-Who may read whom, for a query of block i (every token also reads itself):
+App. B lists the noisy video right after the condition; here the clean part comes first, so
+that at inference the past is a prefix whose keys and values are cached. Attention with a mask
+and per-token RoPE positions does not see the order. Who may read whom, for a query of block i
+(every token also reads itself):
 
     clean video     clean video of blocks <= i
     clean touch     clean touch and clean video of blocks <= i
@@ -18,6 +19,8 @@ Who may read whom, for a query of block i (every token also reads itself):
     state           itself (it is conditioning, as in DreamZero)
 
 Without VideoClean, video queries also read the touch keys that the block-causal rule admits.
+With it, video still reads its block's action keys, and actions read touch: from the second
+layer on touch reaches video through them, as eq:videoclean's literal rule allows (tested).
 """
 
 from dataclasses import dataclass, field
@@ -54,7 +57,10 @@ class TokenLayout:
 
     def span(self, group: int, clean: bool) -> slice:
         """The tokens of `group`'s clean or noisy copies (an empty slice if there are none)."""
-        return next((s for g, c, s in self.runs if (g, c) == (group, clean)), slice(0, 0))
+        hits = [s for g, c, s in self.runs if (g, c) == (group, clean)] or [slice(0, 0)]
+        if len(hits) > 1:
+            raise ValueError(f"the {GROUP_NAMES[group]} tokens ({clean=}) are not contiguous")
+        return hits[0]
 
     def select(self, keep) -> "TokenLayout":
         return TokenLayout(self.group[keep], self.block[keep], self.clean[keep],
@@ -119,8 +125,8 @@ def bias_matrix(layout: TokenLayout, block_bias: torch.Tensor) -> torch.Tensor:
     each action query of block i reading a tactile key of block i (its noisy future touch)."""
     g, b = layout.group, layout.block
     hit = (g == ACTION)[:, None] & (g == FUTURE_TACTILE)[None, :] & (b[:, None] == b[None, :])
-    index = (b - 1).clamp(min=0)[None].expand(block_bias.shape[0], -1)
-    return hit[None] * block_bias.gather(1, index)[:, :, None]
+    index = (b - 1).clamp(min=0)[None].expand(block_bias.shape[0], -1)  # (B, N): each's block
+    return hit[None] * block_bias.gather(1, index)[:, :, None]  # (1, N, N) * (B, N, 1)
 
 
 def additive_mask(allowed: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:

@@ -64,10 +64,10 @@ def predicted_proxy(vae, zt: torch.Tensor, x0_hat: torch.Tensor, blocks: int,
     (B, z, C L, h, w). Block c is decoded after the observed latents of blocks < c, so its
     first transition starts at the observed anchor I_{u_c}, as teacher forcing conditions it.
     """
-    lpb, frames = latents_per_block, []
-    for c in range(blocks):
-        lat = torch.cat([zt[:, :, :1 + c * lpb], x0_hat[:, :, c * lpb:(c + 1) * lpb]], dim=2)
-        frames.append(vae.decode(lat)[:, :, -(4 * lpb + 1):])  # I_{u_c}, then block c's frames
+    lpb, n, frames = latents_per_block, 4 * latents_per_block, []
+    for c in range(1, blocks + 1):  # (B, z, 1 + c L, h, w): observed blocks < c, predicted c
+        lat = torch.cat([zt[:, :, :1 + (c - 1) * lpb], x0_hat[:, :, (c - 1) * lpb:c * lpb]], 2)
+        frames.append(vae.decode(lat)[:, :, -(n + 1):])  # I_{u_c}, then block c's n frames
     frames = (torch.stack(frames, dim=1).transpose(2, 3) + 1) / 2  # (B, C, n + 1, 3, H, W)
     return phi(frames[:, :, :-1], frames[:, :, 1:])
 

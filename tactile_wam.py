@@ -70,9 +70,8 @@ class Config:
     execute: int = 8  # actions executed from each predicted chunk before replanning
     lambda_tactile: float = 1.0  # lambda_tau of eq:total_loss; the paper gives no value
     lambda_proxy: float = 0.05  # eq:force_loss
-    # touch-aware bias (eq:force_score, eq:bias_map): the paper gives no values; these suit
-    # the tiny preset's Phi scale (64 x 32 mosaics, 4 frames between anchors), not derived
-    # for the full preset's resolution
+    # touch-aware bias (eq:force_score, eq:bias_map): the paper gives no values; these suit the
+    # tiny preset's Phi (64 x 32 mosaics, anchors 4 frames apart), not derived for the full one
     bias_alpha: float = 2.0
     bias_theta: float = 0.002
     bias_temperature: float = 0.01
@@ -256,9 +255,6 @@ class TextStandIn(nn.Module):
     def reset_parameters(self):
         self.embed.weight.uniform_(-3**0.5, 3**0.5)[0] = 0  # unit variance, padding at zero
 
-    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        return self.embed(tokens)  # (B, L, text_dim)
-
 
 # ----------------------------------------------------------------------------- flow matching
 
@@ -315,7 +311,7 @@ def weighted_mse(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor,
         pred, target = pred.transpose(1, 2), target.transpose(1, 2)
     err = (pred - target).pow(2)
     valid = torch.ones_like(err) if valid is None else valid.expand_as(err).float()
-    err, valid = err.reshape(err.shape[0], blocks, -1), valid.reshape(err.shape[0], blocks, -1)
+    err, valid = (x.reshape(x.shape[0], blocks, -1) for x in (err, valid))  # (B, C, per block)
     per_sample = (err * weight[:, :, None] * valid).sum((1, 2)) / valid.sum((1, 2)).clamp(min=1)
     return per_sample.mean()
 
@@ -356,9 +352,9 @@ def rope_angles(layout: attn.TokenLayout, cfg: Config) -> torch.Tensor:
 
 def apply_rope(x: torch.Tensor, rope: torch.Tensor) -> torch.Tensor:
     """x: (B, H, N, d), channel pairs (2i, 2i + 1) rotated by rope = (cos, sin) (2, N, d / 2)."""
-    cos, sin = rope.to(x.dtype)
-    x1, x2 = x[..., 0::2], x[..., 1::2]
-    return torch.stack([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1).flatten(-2)
+    cos, sin = rope  # in float, as Wan rotates, also under bf16 autocast
+    x1, x2 = x.float()[..., 0::2], x.float()[..., 1::2]
+    return torch.stack([x1 * cos - x2 * sin, x1 * sin + x2 * cos], -1).flatten(-2).to(x.dtype)
 
 
 def patchify(lat: torch.Tensor) -> torch.Tensor:
@@ -497,7 +493,6 @@ class TactileWAM(nn.Module):
         for name in ("action", "state"):  # 1st / 99th percentiles, set from the data
             self.register_buffer(f"{name}_q01", torch.full((cfg.action_dim,), -1.0))
             self.register_buffer(f"{name}_q99", torch.ones(cfg.action_dim))
-
         self.video_grid = tuple(n // 2 for n in cfg.latent_hw(cfg.image_size))
         self.tactile_grid = tuple(n // 2 for n in cfg.latent_hw(cfg.tactile_size))
         with torch.device("cpu"):  # index tables stay real even when the weights are on meta
@@ -591,7 +586,7 @@ class TactileWAM(nn.Module):
         return self.velocities(x, e0, layout)
 
     def text_context(self, tokens: torch.Tensor) -> torch.Tensor:
-        return self.text_embedding(self.text_encoder(tokens))  # (B, L, D)
+        return self.text_embedding(self.text_encoder.embed(tokens))  # (B, L, D)
 
     def text_keys_values(self, tokens: torch.Tensor) -> list:
         """Each layer's cross-attention (k, v) of the text, computed once for all Euler steps."""
@@ -600,7 +595,8 @@ class TactileWAM(nn.Module):
 
     @torch.no_grad()
     def encode(self, frames: torch.Tensor, size: tuple) -> tuple:
-        """eq:tactile_enc: uint8 (B, T, 3, H, W) -> latents (B, z, 1 + (T - 1) / 4, h, w), unit."""
+        """E_Wan of eq:tactile_enc, for video and touch mosaics alike: uint8 (B, T, 3, H, W) ->
+        latents (B, z, 1 + (T - 1) / 4, h, w) and the frames in [0, 1]."""
         unit = to_unit(frames.to(self.device), size)
         return self.vae.encode(vae_input(unit)), unit
 
@@ -629,14 +625,14 @@ class TactileWAM(nn.Module):
         """forward(batch) -> (loss, logs), so DDP and FSDP wrappers see the training call."""
         return self.loss(batch, generator, noise)
 
-    def draw_noise(self, batch_size: int, generator=None, blocks: int | None = None) -> dict:
-        """eq:appendix_flow_training's draws (CPU): a level per block, noise of video, action,
-        touch (noise only, of `blocks` blocks, to sample). generator: one or train.noise_streams();
-        drawn apart from loss() so that data-parallel ranks can slice the global batch's draws."""
-        cfg, c = self.cfg, blocks or self.cfg.blocks
+    def draw_noise(self, batch_size: int, generator=None, sampling: bool = False) -> dict:
+        """eq:appendix_flow_training's draws (CPU): a level per block, noise of video, action and
+        touch; `sampling`: one sampled block's initial noise alone. generator: one, or
+        train.noise_streams(); apart from loss(), so data-parallel ranks slice the global draws."""
+        cfg, c = self.cfg, 1 if sampling else self.cfg.blocks
         streams = generator if isinstance(generator, dict) else defaultdict(lambda: generator)
         lat = (batch_size, cfg.latent_channels, c * cfg.latents_per_block)
-        noise = {} if blocks else {"level": torch.randint(
+        noise = {} if sampling else {"level": torch.randint(
             0, cfg.train_levels, (batch_size, cfg.blocks), generator=streams["level"])}
         shapes = {"video": (*lat, *cfg.latent_hw(cfg.image_size)),
                   "action": (batch_size, c * cfg.actions_per_block, cfg.action_dim),
@@ -721,7 +717,8 @@ class TactileWAM(nn.Module):
         layout, allowed, rope = self.sampling[block]
         rope, n = rope.to(dev), int(layout.clean.sum())  # the first n tokens are the clean past
         zv, b = self.encode(obs["video"], cfg.image_size)[0], obs["video"].shape[0]
-        x = {k: v.to(dev) for k, v in (noise or self.draw_noise(b, generator, 1)).items()}
+        noise = noise or self.draw_noise(b, generator, sampling=True)
+        x = {k: v.to(dev) for k, v in noise.items()}
         clean, bias = {"clean_video": zv}, torch.zeros(b, cfg.blocks, device=dev)
         if parts.tactile:
             clean["clean_tactile"], unit = self.encode(obs["tactile"], cfg.tactile_size)
