@@ -352,9 +352,9 @@ def rope_angles(layout: attn.TokenLayout, cfg: Config) -> torch.Tensor:
 
 def apply_rope(x: torch.Tensor, rope: torch.Tensor) -> torch.Tensor:
     """x: (B, H, N, d), channel pairs (2i, 2i + 1) rotated by rope = (cos, sin) (2, N, d / 2)."""
-    cos, sin = rope  # in float, as Wan rotates, also under bf16 autocast
-    x1, x2 = x.float()[..., 0::2], x.float()[..., 1::2]
-    return torch.stack([x1 * cos - x2 * sin, x1 * sin + x2 * cos], -1).flatten(-2).to(x.dtype)
+    cos, sin = rope.to(x.dtype)
+    x1, x2 = x[..., 0::2], x[..., 1::2]
+    return torch.stack([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1).flatten(-2)
 
 
 def patchify(lat: torch.Tensor) -> torch.Tensor:
@@ -390,12 +390,12 @@ class Attention(nn.Module):
 
     def keys_values(self, src):
         """(B, N, D) -> k, v (B, H, N, d): for cross-attention, once per text context."""
-        return self.split(self.norm_k(self.k(src))), self.split(self.v(src))
+        return self.split(self.norm_k(self.k(src).float())), self.split(self.v(src))
 
     def forward(self, x, context_kv=None, rope=None, mask=None, cache=None, backend="sdpa"):
         """Self-attention with RoPE, or cross-attention on context_kv from keys_values();
         cache: (k, v) of earlier tokens to prepend. Returns (output, (k, v) of these tokens)."""
-        q = self.split(self.norm_q(self.q(x)))
+        q = self.split(self.norm_q(self.q(x).float()))  # q, k normed and rotated in float
         k, v = self.keys_values(x) if context_kv is None else context_kv
         if rope is not None:  # self-attention: q and k are the same tokens
             q, k = apply_rope(q, rope), apply_rope(k, rope)
