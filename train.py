@@ -168,8 +168,9 @@ def load_checkpoint(path: str, cfg: Config | None = None) -> dict:
             raise ValueError(f"checkpoint {path} was trained with {key}={value!r}, an option "
                              f"tried and not adopted; load it at commit e5ff1a1")
     if cfg is not None:
-        diff = {k: (v, asdict(cfg).get(k)) for k, v in ckpt["config"].items()
-                if asdict(cfg).get(k) != v and k != "grad_checkpoint"}
+        want = asdict(cfg)
+        diff = {k: (v, want.get(k)) for k, v in ckpt["config"].items()
+                if want.get(k) != v and k != "grad_checkpoint"}
         if diff:
             lines = ", ".join(f"{k}: checkpoint {a!r} vs requested {b!r}" for k, (a, b) in
                               diff.items())
