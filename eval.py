@@ -288,15 +288,17 @@ class WAMPolicy:
             if out[key] is None:
                 frames.append(None)
                 continue
-            past, _ = m.encode(ctx[key], size)
-            dec = m.vae.decode(torch.cat([past, out[key]], dim=2))[0, :, -cfg.frames_per_block:]
+            past, n = m.encode(ctx[key], size)[0], cfg.frames_per_block
+            # The decoded anchor (the last observed frame), then the block's n predicted frames.
+            dec = m.vae.decode(torch.cat([past, out[key]], dim=2))[0, :, -n - 1 :]
             img = ((dec.clamp(-1, 1) + 1) * 127.5).round().byte().permute(1, 2, 3, 0).numpy()
-            frames.append(np.repeat(img, self.stride, axis=0))
-        if out["tactile"] is not None:  # Phi-hat of each predicted step against the one before
-            touch = unit(frames[1])  # (steps, 3, H, W)
-            first = unit(self.obs[-1]["tactile"])[None]
-            self.phi_pred = phi(torch.cat([first, touch[:-1]]), touch).numpy()
-        return frames
+            frames.append(img)
+        if out["tactile"] is not None:
+            # Phi-hat of each predicted frame against the decoded one before, as eq:predicted_proxy
+            # has it; against the observed anchor, the first step measured the decoder's error.
+            touch = unit(frames[1])  # (1 + n, 3, H, W)
+            self.phi_pred = np.repeat(phi(touch[:-1], touch[1:]).numpy(), self.stride, axis=0)
+        return [None if f is None else np.repeat(f[1:], self.stride, axis=0) for f in frames]
 
 
 class StepPolicy:

@@ -27,6 +27,7 @@ class Variant:
     videoclean: bool  # eq:videoclean: video queries never read tactile keys
     proxy_loss: bool  # eq:force_loss: SmoothL1 on Phi of decoded predicted touch
     touch_bias: bool  # eq:biased_attention: contact-change bias on action -> touch logits
+    gate: bool = False  # not in the paper: touch history shown only where ||F_obs|| > theta
 
 
 VARIANTS = {
@@ -37,6 +38,7 @@ VARIANTS = {
     "no_videoclean": Variant(True, False, True, True),
     "force_only": Variant(True, True, True, False),
     "bias_only": Variant(True, True, False, True),
+    "gated": Variant(True, True, True, True, gate=True),  # `full` plus the contact gate
 }
 
 
@@ -70,6 +72,7 @@ class Config:
     execute: int = 8  # actions executed from each predicted chunk before replanning
     lambda_tactile: float = 1.0  # lambda_tau of eq:total_loss; the paper gives no value
     lambda_proxy: float = 0.05  # eq:force_loss
+    touch_dropout: float = 0.0  # not in the paper: P(a sample's touch history is hidden)
     # touch-aware bias (eq:force_score, eq:bias_map): the paper gives no values; these suit the
     # tiny preset's Phi (64 x 32 mosaics, anchors 4 frames apart), not derived for the full one
     bias_alpha: float = 2.0
@@ -99,6 +102,8 @@ class Config:
                              f"({self.frames_per_block}), got {self.actions_per_block=}")
         if not 1 <= self.execute <= self.actions_per_block:
             raise ValueError(f"execute must be in 1..{self.actions_per_block}, got {self.execute=}")
+        if not 0 <= self.touch_dropout < 1:
+            raise ValueError(f"touch_dropout must be in [0, 1), got {self.touch_dropout=}")
         if self.attention not in ("sdpa", "flex"):
             raise ValueError(f"attention must be 'sdpa' or 'flex', got {self.attention=}")
 
@@ -481,6 +486,10 @@ class TactileWAM(nn.Module):
             self.tactile_embedding = nn.Linear(4 * z, d)
             self.tactile_modality = nn.Parameter(torch.zeros(d))
             self.tactile_head = nn.Linear(d, 4 * z)
+        if parts.gate or cfg.touch_dropout:  # what hidden touch history is shown as
+            self.no_contact = nn.Parameter(torch.zeros(d))
+        if parts.proxy_loss:  # Phi's spread on the demos (train.py), so L_proxy weighs in at O(1)
+            self.register_buffer("proxy_scale", torch.ones(6))
         self.action_embedding = nn.Linear(cfg.action_dim, d)
         self.action_time = nn.Sequential(nn.Linear(2 * d, d), nn.SiLU(), nn.Linear(d, d))
         self.action_head = nn.Sequential(nn.Linear(d, cfg.action_hidden), nn.ReLU(),
@@ -545,8 +554,15 @@ class TactileWAM(nn.Module):
         def touch(lat):  # 2x2 patches of 4 z values, a linear layer, the modality embedding
             return self.tactile_embedding(patchify(lat)) + self.tactile_modality
 
+        def history(lat):  # where `touch_shown` (B, latents) is False: the no-contact token
+            x, shown = touch(lat), inputs.get("touch_shown")
+            if shown is None:
+                return x
+            shown = shown.repeat_interleave(x.shape[1] // shown.shape[1], dim=1)[..., None]
+            return torch.where(shown, x, self.no_contact.to(x.dtype))
+
         embed = {attn.VIDEO: lambda lat: self.patch_embedding(lat).flatten(2).transpose(1, 2),
-                 attn.TACTILE_HISTORY: touch, attn.FUTURE_TACTILE: touch,
+                 attn.TACTILE_HISTORY: history, attn.FUTURE_TACTILE: touch,
                  attn.STATE: self.state_embedding}
         return torch.cat([self.embed_action(inputs["action"], t[:, span]) if g == attn.ACTION
                           else embed[g](inputs[INPUT_KEYS[g, clean]])
@@ -615,6 +631,16 @@ class TactileWAM(nn.Module):
         return {"tactile_proxy": proxy.transition_proxy(unit, c),
                 "touch_bias": self.block_bias(unit, tactile_prev, c)}
 
+    def touch_shown(self, bias: torch.Tensor, latents: int, keep=None):
+        """Which clean touch latents are shown (B, latents), or None where all are: with the
+        gate, latent j only if its block's b_c > 0 (||F_obs|| > theta); `keep` (B,) bool."""
+        if not self.cfg.parts.gate and keep is None:
+            return None
+        j = torch.arange(latents, device=bias.device)  # latent j ends at anchor ceil(j / L)
+        block = (j + self.cfg.latents_per_block - 1) // self.cfg.latents_per_block
+        shown = bias[:, block] > 0 if self.cfg.parts.gate else torch.ones_like(bias[:, block] > 0)
+        return shown if keep is None else shown & keep.to(bias.device)[:, None]
+
     def attention_mask(self, layout, mask, bias=None):
         """The additive mask plus, in variants with it, eq:biased_attention's bias from b_c."""
         if bias is None or not self.cfg.parts.touch_bias:
@@ -639,6 +665,9 @@ class TactileWAM(nn.Module):
                   "tactile": (*lat, *cfg.latent_hw(cfg.tactile_size))}
         for key in shapes if cfg.parts.tactile else ("video", "action"):
             noise[key] = torch.randn(shapes[key], generator=streams[key])
+        if cfg.touch_dropout and not sampling:  # after the levels, so other draws stay put
+            noise["touch_keep"] = torch.rand(batch_size, generator=streams["level"]) >= \
+                cfg.touch_dropout
         return noise
 
     def loss(self, batch: dict, generator=None, noise: dict | None = None) -> tuple:
@@ -671,6 +700,7 @@ class TactileWAM(nn.Module):
             if len(touch) < 2:
                 touch = self.touch_targets(batch["tactile"], batch["tactile_prev"])
             bias = touch["touch_bias"]
+            inputs["touch_shown"] = self.touch_shown(bias, clean, noise.get("touch_keep"))
         v = self.denoise(self.layout, inputs, self.layout.levels(sigma * cfg.train_levels),
                          self.text_context(batch["text_tokens"].to(dev)), self.rope,
                          self.attention_mask(self.layout, self.mask, bias))
@@ -680,7 +710,8 @@ class TactileWAM(nn.Module):
         if parts.proxy_loss:  # transition k (frame k - 1 -> k) is valid when frame k is
             x0_hat = predict_x0(inputs["tactile"], v["tactile"], s_lat)
             f_hat = proxy.predicted_proxy(self.vae, zt, x0_hat, c, lpb)
-            losses["proxy"] = proxy.proxy_loss(f_hat, touch["tactile_proxy"],
+            losses["proxy"] = proxy.proxy_loss(f_hat / self.proxy_scale,
+                                               touch["tactile_proxy"] / self.proxy_scale,
                                                frame_valid[:, 1:].unflatten(1, (c, -1)))
         lambdas = {"video": 1, "action": 1, "tactile": cfg.lambda_tactile,
                    "proxy": cfg.lambda_proxy}
@@ -723,6 +754,7 @@ class TactileWAM(nn.Module):
         if parts.tactile:
             clean["clean_tactile"], unit = self.encode(obs["tactile"], cfg.tactile_size)
             bias[:, :block] = self.block_bias(unit, obs["tactile_prev"], block)
+            clean["touch_shown"] = self.touch_shown(bias, clean["clean_tactile"].shape[2])
         mask = self.attention_mask(layout, attn.additive_mask(allowed.to(dev)), bias)
         text_kv, state = self.text_keys_values(obs["text_tokens"].to(dev)), obs["state"].to(dev)
         past, now = layout.select(slice(None, n)), layout.select(slice(n, None))

@@ -1,5 +1,6 @@
 """Tests: exact properties of the paper's formulas, masks and invariances, on the CPU in seconds."""
 
+import dataclasses
 import functools
 import hashlib
 import json
@@ -398,9 +399,11 @@ def test_config_errors_name_the_field():
         Config.preset("tiny", state_in_actions=True)
 
 
-def test_variants_are_the_papers():
+def test_variants_are_the_papers_and_the_gated_remedy():
     assert set(VARIANTS) == {"rgb", "naive", "videoclean", "full", "no_videoclean", "force_only",
-                             "bias_only"}
+                             "bias_only", "gated"}
+    assert VARIANTS["gated"] == dataclasses.replace(VARIANTS["full"], gate=True)
+    assert not any(v.gate for name, v in VARIANTS.items() if name != "gated")
     rgb = TactileWAM(Config.preset("tiny", variant="rgb"))
     assert not hasattr(rgb, "tactile_embedding")
     assert not ((rgb.layout.group == attn.TACTILE_HISTORY)
@@ -787,8 +790,90 @@ def test_losses_and_samples_are_those_of_e5ff1a1(variant):
 def test_checkpoint_keys_are_those_of_e5ff1a1(variant, digest):
     # SHA-1 of the state dict's names and shapes, in order, as the model of e5ff1a1 made them.
     sd = TactileWAM(Config.preset("tiny", variant=variant)).state_dict()
-    text = ";".join(f"{k}:{tuple(v.shape)}" for k, v in sd.items())
+    assert ("proxy_scale" in sd) == (variant == "full")  # the one key added since
+    text = ";".join(f"{k}:{tuple(v.shape)}" for k, v in sd.items() if k != "proxy_scale")
     assert hashlib.sha1(text.encode()).hexdigest() == digest
+
+
+def test_a_checkpoint_without_proxy_scale_loads_with_the_raw_phi_it_trained_on():
+    import train
+
+    cfg = Config.preset("tiny")
+    sd = {k: v for k, v in TactileWAM(cfg).state_dict().items() if k != "proxy_scale"}
+    model = train.model_from_checkpoint({"config": dataclasses.asdict(cfg), "model": sd})
+    assert torch.equal(model.proxy_scale, torch.ones(6))
+
+
+def test_proxy_spread_is_the_std_of_each_of_phis_numbers():
+    import train
+
+    f = torch.randn(5, 2, 4, 6, generator=torch.Generator().manual_seed(0)) * torch.arange(1, 7)
+    assert torch.allclose(train.proxy_spread(f), f.reshape(-1, 6).std(0))
+    assert train.proxy_spread(torch.zeros(3, 1, 1, 6)).min() > 0  # never a division by zero
+
+
+def test_proxy_loss_is_on_phi_over_its_spread(monkeypatch):
+    cfg = Config.preset("tiny")
+    model = _perturb(TactileWAM(cfg))
+    batch, noise = example_batch(cfg), _fixed_noise(model)
+    batch.update(model.touch_targets(batch["tactile"], batch["tactile_prev"]))
+    _, raw = model.loss(batch, noise=noise)
+    seen, loss = [], proxy.proxy_loss
+    monkeypatch.setattr(proxy, "proxy_loss", lambda *a: seen.append(a) or loss(*a))
+    scale = torch.arange(1.0, 7.0)
+    model.proxy_scale.copy_(scale)
+    _, logs = model.loss(batch, noise=noise)
+    f_hat, f_star, _ = seen[0]
+    assert torch.equal(f_star, batch["tactile_proxy"] / scale)
+    assert logs["proxy"] == pytest.approx(loss(f_hat, f_star, seen[0][2]).item())
+    assert logs["proxy"] < raw["proxy"] and logs["video"] == raw["video"]
+
+
+def test_gate_shows_touch_history_only_where_its_block_bias_is_positive():
+    cfg = Config.preset("tiny", variant="gated", blocks=3, latents_per_block=2,
+                        actions_per_block=8)
+    model = _perturb(TactileWAM(cfg))
+    bias = torch.tensor([[0.0, 1.0, 0.0], [0.5, 0.0, 2.0]])
+    # Latent 0 ends at anchor u_1, latents 1-2 at u_2, latents 3-4 at u_3.
+    assert model.touch_shown(bias, 5).tolist() == [[False, True, True, False, False],
+                                                   [True, False, False, True, True]]
+    keep = torch.tensor([True, False])
+    assert model.touch_shown(bias, 5, keep)[1].tolist() == [False] * 5
+    full = TactileWAM(Config.preset("tiny"))
+    assert full.touch_shown(bias, 5) is None  # no gate, no dropout: every latent shown
+    lat = torch.randn(2, cfg.latent_channels, 5, *full.cfg.latent_hw(cfg.tactile_size))
+    layout = model.layout.select(model.layout.group == attn.TACTILE_HISTORY)
+    tokens = model.embed_tokens(layout, {"clean_tactile": lat,
+                                         "touch_shown": model.touch_shown(bias, 5)},
+                                torch.zeros(2, len(layout)))
+    per_latent = tokens.unflatten(1, (5, -1))  # (B, latents, tokens of a latent, D)
+    hidden = ~model.touch_shown(bias, 5)
+    assert torch.equal(per_latent[hidden], model.no_contact.expand_as(per_latent[hidden]))
+    shown = model.embed_tokens(layout, {"clean_tactile": lat}, torch.zeros(2, len(layout)))
+    assert torch.equal(per_latent[~hidden], shown.unflatten(1, (5, -1))[~hidden])
+
+
+def test_touch_dropout_draws_after_every_other_draw():
+    plain = TactileWAM(Config.preset("tiny"))
+    dropped = TactileWAM(Config.preset("tiny", touch_dropout=0.5))
+    from train import noise_streams
+
+    a, b = plain.draw_noise(256, noise_streams(0)), dropped.draw_noise(256, noise_streams(0))
+    assert set(b) - set(a) == {"touch_keep"} and all(torch.equal(a[k], b[k]) for k in a)
+    assert 0.35 < b["touch_keep"].float().mean() < 0.65
+    assert "touch_keep" not in dropped.draw_noise(2, sampling=True)
+    with pytest.raises(ValueError, match="touch_dropout"):
+        Config.preset("tiny", touch_dropout=1.0)
+
+
+def test_dtype_is_fp32_where_the_cpu_lacks_native_bf16(monkeypatch):
+    import train
+
+    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)
+    cpu = torch.device("cpu")
+    assert train.compute_dtype("auto", None, None, 8, cpu) == torch.float32
+    assert train.compute_dtype("bfloat16", None, None, 8, cpu) == torch.bfloat16
+    assert train.compute_dtype("auto", None, None, 8, torch.device("cuda")) == torch.bfloat16
 
 
 def test_precomputed_touch_targets_give_the_same_loss():

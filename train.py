@@ -182,10 +182,17 @@ def load_checkpoint(path: str, cfg: Config | None = None) -> dict:
 DEFAULT_WEIGHTS = "raw"
 
 
+def with_unit_proxy_scale(model: TactileWAM, state: dict) -> dict:
+    """A checkpoint from before 'proxy_scale' (commit 32b483c and older) trained on raw Phi."""
+    if hasattr(model, "proxy_scale") and "proxy_scale" not in state:
+        return {**state, "proxy_scale": torch.ones(6)}
+    return state
+
+
 def model_from_checkpoint(ckpt: dict, weights: str = DEFAULT_WEIGHTS) -> TactileWAM:
     """Rebuild the model of a checkpoint; weights 'ema' or 'raw'."""
     model = TactileWAM(Config(**ckpt["config"]))  # Config turns the saved sizes into tuples
-    model.load_state_dict(ckpt["model"])
+    model.load_state_dict(with_unit_proxy_scale(model, ckpt["model"]))
     if weights == "ema":
         model.load_state_dict(ckpt["ema"], strict=False)
     model.vae.freeze()
@@ -358,6 +365,13 @@ class Windows:
         self.precomputed = {k: torch.cat(v) for k, v in parts.items()}
 
 
+def proxy_spread(f_star: torch.Tensor) -> torch.Tensor:
+    """Each of Phi's six numbers' standard deviation over the windows' transitions (N, C, n, 6):
+    L_proxy on F / spread makes 0.05 L_proxy a term of the loss, where raw Phi (about 3e-4 on
+    64 x 32 mosaics) left it at 1e-7 of it."""
+    return f_star.flatten(0, -2).double().std(0).clamp(min=1e-8).float()
+
+
 def fit_normalization(episodes: list) -> dict:
     """App. B: 1st / 99th percentiles of each valid action and state dim (padding: 0, 0)."""
     stats = {}
@@ -445,6 +459,33 @@ def make_optimizer(model: torch.nn.Module, lr: float, fused: bool = True) -> tor
                              fused=fused)
 
 
+def compute_dtype(choice: str, model: TactileWAM, data: Windows, batch_size: int,
+                  device: torch.device) -> torch.dtype:
+    """--dtype: bf16 on CUDA; on a CPU only where oneDNN runs bf16 natively and three timed
+    forward-backward passes on a batch are 10 % faster in it than in fp32. On this project's
+    AVX512 machine bf16 matmuls are 4x faster, yet the tiny step is 1.3x slower (the casts)."""
+    if choice != "auto":
+        return getattr(torch, choice)
+    if device.type == "cuda":
+        return torch.bfloat16
+    if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+        return torch.float32
+    batch = data.batch(range(min(batch_size, len(data))))
+    noise = model.draw_noise(len(batch["action"]), torch.Generator().manual_seed(0))
+
+    def seconds(dtype):
+        times = []
+        for _ in range(4):
+            start = time.perf_counter()
+            with torch.autocast("cpu", dtype=dtype, enabled=dtype != torch.float32):
+                model(batch, noise=noise)[0].backward()
+            times.append(time.perf_counter() - start)
+        model.zero_grad(set_to_none=True)
+        return min(times[1:])
+    fp32, bf16 = seconds(torch.float32), seconds(torch.bfloat16)
+    return torch.bfloat16 if bf16 < 0.9 * fp32 else torch.float32
+
+
 @torch.no_grad()
 def ema_update(ema: dict, model: torch.nn.Module, decay: float):
     params = [p.detach().float() for p in model.parameters() if p.requires_grad]
@@ -475,7 +516,7 @@ def full_training_state(model, opt, ema: dict, fsdp: bool) -> tuple:
 def load_training_state(model, opt, ema: dict, ckpt: dict, fsdp: bool):
     """The inverse of full_training_state: every rank loads the full state and keeps its shard."""
     if not fsdp:
-        model.load_state_dict(ckpt["model"])
+        model.load_state_dict(with_unit_proxy_scale(model, ckpt["model"]))
         opt.load_state_dict(ckpt["optimizer"])
         for k in ema:
             ema[k].copy_(ckpt["ema"][k])
@@ -543,7 +584,9 @@ def parse_args(argv=None):
     p.add_argument("--stop-after", type=int, help="stop (as if killed) after this many steps")
     p.add_argument("--ckpt-every", type=int, default=500)
     p.add_argument("--log-every", type=int, default=10)
-    p.add_argument("--bf16", action="store_true", help="bf16 autocast (default on CUDA)")
+    p.add_argument("--dtype", default="auto", choices=["auto", "float32", "bfloat16"],
+                   help="autocast dtype; auto: bf16 on CUDA, on a CPU only where a timed step "
+                        "runs faster in it (an AVX2 CPU emulates bf16 matmuls 100x slower)")
     p.add_argument("--threads", type=int, help="CPU threads per process (default: torch's, "
                    "all cores); 1 for runs side by side (bench.py model compares 1 and 2)")
     p.add_argument("--fsdp", action="store_true", help="FSDP2 fully_shard instead of DDP")
@@ -689,6 +732,9 @@ def main(argv=None):
         getattr(model, key).copy_(torch.as_tensor(value, dtype=torch.float32))
     data = Windows(episodes, cfg, stats, cfg.text_len)
     data.encode_all(model)
+    if cfg.parts.proxy_loss:  # the paper is silent on Phi's scale: its spread on these demos
+        model.proxy_scale.copy_(proxy_spread(data.precomputed["tactile_proxy"]))
+        log0(f"proxy scale (std of F* per dim): {model.proxy_scale.tolist()}")
 
     # 4. The distributed wrapper, then optimiser, schedule and EMA over the (sharded) weights.
     train_model, fsdp = model, world > 1 and args.fsdp
@@ -736,7 +782,10 @@ def main(argv=None):
             plot_losses(history, os.path.join(run_dir, "loss.png"))
 
     # 5. The training loop: one flat loop, a fixed log line.
-    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16 or on_cuda)
+    dtype = compute_dtype(args.dtype, model, data, args.batch_size // world, device)
+    args.dtype_used = str(dtype)  # saved with the checkpoint's args
+    log0(f"autocast dtype: {dtype} (--dtype {args.dtype})")
+    autocast = torch.autocast(device.type, dtype=dtype, enabled=dtype != torch.float32)
     model.train()
     local = args.batch_size // world
     bar = tqdm(total=args.steps, initial=step, desc=f"train {args.name}", disable=rank > 0)
