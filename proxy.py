@@ -62,14 +62,20 @@ def predicted_proxy(vae, zt: torch.Tensor, x0_hat: torch.Tensor, blocks: int,
 
     zt: observed tactile latents (B, z, 1 + C L, h, w); x0_hat: the predicted clean future
     (B, z, C L, h, w). Block c is decoded after the observed latents of blocks < c, so its
-    first transition starts at the observed anchor I_{u_c}, as teacher forcing conditions it.
+    first transition starts at the (decoded) observed anchor I_{u_c}, as teacher forcing
+    conditions it. The observed past is decoded once without gradient; every block's
+    prediction then continues from its anchor's context in one batched call (rows c B + b).
     """
-    lpb, n, frames = latents_per_block, 4 * latents_per_block, []
-    for c in range(1, blocks + 1):  # (B, z, 1 + c L, h, w): observed blocks < c, predicted c
-        lat = torch.cat([zt[:, :, :1 + (c - 1) * lpb], x0_hat[:, :, (c - 1) * lpb:c * lpb]], 2)
-        frames.append(vae.decode(lat)[:, :, -(n + 1):])  # I_{u_c}, then block c's n frames
-    frames = (torch.stack(frames, dim=1).transpose(2, 3) + 1) / 2  # (B, C, n + 1, 3, H, W)
-    return phi(frames[:, :, :-1], frames[:, :, 1:])
+    lpb, n, b = latents_per_block, 4 * latents_per_block, zt.shape[0]
+    with torch.no_grad():
+        observed, context = vae.decode_with_context(zt[:, :, :1 + (blocks - 1) * lpb])
+    anchors = [c * n for c in range(blocks)]  # u_c, the last observed frame before block c
+    context = [torch.cat([h[:, :, u + 1 : u + 3] for u in anchors]) for h in context]
+    x0_blocks = x0_hat.unflatten(2, (blocks, lpb)).movedim(2, 0).flatten(0, 1)  # (C B, z, L, ..)
+    predicted = vae.decode_next(x0_blocks, context).unflatten(0, (blocks, b))  # (C, B, 3, n, ..)
+    anchor = torch.stack([observed[:, :, u] for u in anchors])[:, :, :, None]
+    frames = (torch.cat([anchor, predicted], dim=3).transpose(2, 3) + 1) / 2  # (C, B, n + 1, ..)
+    return phi(frames[:, :, :-1], frames[:, :, 1:]).transpose(0, 1)
 
 
 def observed_proxy(frames: torch.Tensor, prev_frame: torch.Tensor, blocks: int,

@@ -226,13 +226,35 @@ class CausalVAE(nn.Module):
         h = h.view(b, w, t // 4, 4, hh, ww).transpose(2, 3).reshape(b, 4 * w, t // 4, hh, ww)
         return self.to_latent(h)
 
+    def _frames(self, z: torch.Tensor) -> torch.Tensor:
+        """(B, z, k, h, w) -> (B, width, 4k, h, w): each latent frame back to its 4 frames."""
+        h = self.from_latent(z)
+        b, _, n, hh, ww = h.shape
+        h = h.view(b, 4, self.width, n, hh, ww).permute(0, 2, 3, 1, 4, 5)
+        return h.reshape(b, self.width, 4 * n, hh, ww)
+
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """(B, z, 1 + k, h, w) -> (B, 3, 1 + 4k, H, W), roughly in [-1, 1]."""
-        h = self.from_latent(z)
-        b, _, n, hh, ww = h.shape  # each latent frame back to its 4 frames
-        h = h.view(b, 4, self.width, n, hh, ww).permute(0, 2, 3, 1, 4, 5)
-        h = h.reshape(b, self.width, 4 * n, hh, ww)
-        return self.decoder(h[:, :, 3:])  # drop the repeated first frame
+        return self.decoder(self._frames(z)[:, :, 3:])  # drop the repeated first frame
+
+    def decode_with_context(self, z: torch.Tensor) -> tuple:
+        """decode(z), and each causal conv's input frames after its two zero frames: the left
+        context from which decode_next() continues (Wan's VAE caches features the same way)."""
+        h, context = self._frames(z)[:, :, 3:], []
+        for layer in self.decoder:
+            if isinstance(layer, CausalConv3d):
+                context.append(F.pad(h, (0, 0, 0, 0, 2, 0)))
+            h = layer(h)
+        return h, context
+
+    def decode_next(self, z: torch.Tensor, context: list) -> torch.Tensor:
+        """The 4k frames of latents z (B, z, k, h, w) that follow a decoded past, as decoding
+        past and z together gives them; context: per causal conv, its two input frames before."""
+        h, convs = self._frames(z), iter(context)
+        for layer in self.decoder:
+            h = (nn.Conv3d.forward(layer, torch.cat([next(convs), h], dim=2))
+                 if isinstance(layer, CausalConv3d) else layer(h))
+        return h
 
     def freeze(self) -> "CausalVAE":
         """Eval mode, no gradient into the weights (inputs still get theirs); channels-last
