@@ -115,11 +115,13 @@ def step_worker(args):
     import train
 
     torch.set_num_threads(args.threads)
-    model, batch, noise = tiny_setup(args.variant, args.batch_size)
+    recipe = train.TRAIN_DEFAULTS["tiny"]  # worker "recipe": that code's default batch and lr
+    batch_size = recipe["batch_size"] if args.worker == "recipe" else args.batch_size
+    model, batch, noise = tiny_setup(args.variant, batch_size)
     out = {}
-    if args.worker == "step":
+    if args.worker in ("step", "recipe"):
         if hasattr(train, "make_optimizer"):
-            opt = train.make_optimizer(model, 1e-3)
+            opt = train.make_optimizer(model, recipe["lr"] if args.worker == "recipe" else 1e-3)
         else:  # d0995ee and older built the optimiser inline in main()
             opt = torch.optim.AdamW(train.param_groups(model, 1e-5), lr=1e-3, betas=(0.95, 0.999),
                                     eps=1e-8)
@@ -201,7 +203,8 @@ def model_speed(args):
     codes = {"now": here, BASELINE: checkout(BASELINE, tmp), REFERENCE: checkout(REFERENCE, tmp)}
     arms = [("step", c, 1, "full") for c in codes] + [("step", "now", 2, "full")] + \
         [("step", c, 1, v) for v in ("naive", "rgb") for c in ("now", BASELINE)] + \
-        [(w, c, 1, "full") for w in ("policy-cached", "policy-plain") for c in ("now", BASELINE)]
+        [(w, c, 1, "full") for w in ("policy-cached", "policy-plain") for c in ("now", BASELINE)] + \
+        [("recipe", c, 2, "full") for c in ("now", BASELINE)]
     results = {arm: [] for arm in arms}
     for _ in range(args.rounds):
         for arm in arms:
@@ -234,7 +237,43 @@ def model_speed(args):
         print(f"policy call {worker[7:]:6s} (block 1, {Config.preset('tiny').sample_steps} Euler "
               f"steps, batch 1, 1 thread): now {now:.1f} ms, {BASELINE} {base:.1f} ms "
               f"(x{base / now:.2f})")
+    time_to_quality(ms["recipe", "now", 2, "full"], ms["recipe", BASELINE, 2, "full"])
     print(f"load average {os.getloadavg()[0]:.1f} at the end")
+
+
+# e5ff1a1 reached this quality with --steps 12000 (its default: 6000): peg `full` validation
+# successes of 50 at training seeds 42 / 43 / 44 (NOTES.md, the 12000-step sweep).
+QUALITY_STEPS, QUALITY = 12000, (30, 29, 38)
+BASELINE_DEFAULT = dict(steps=6000, batch_size=8)
+QUALITY_RECORDS = "results/choices/peg-full-s{seed}-default.json"
+
+
+def time_to_quality(now_ms: float, base_ms: float):
+    """Each code's default training step (its batch, 2 threads) times the steps it trains, and
+    the validation successes of the default recipe's records at seeds 42-44 against QUALITY."""
+    import json
+
+    from train import TRAIN_DEFAULTS
+
+    now = TRAIN_DEFAULTS["tiny"]
+    minutes = {"now": now["steps"] * now_ms / 60_000,
+               BASELINE: BASELINE_DEFAULT["steps"] * base_ms / 60_000,
+               "quality": QUALITY_STEPS * base_ms / 60_000}
+    print(f"default recipe, 2 threads: now {now['steps']} steps of batch {now['batch_size']} x "
+          f"{now_ms:.1f} ms = {minutes['now']:.1f} min; {BASELINE} {BASELINE_DEFAULT['steps']} "
+          f"steps of batch 8 x {base_ms:.1f} ms = {minutes[BASELINE]:.1f} min "
+          f"(x{minutes[BASELINE] / minutes['now']:.2f})")
+    got = []
+    for seed in (42, 43, 44):
+        path = QUALITY_RECORDS.format(seed=seed)
+        if os.path.exists(path):
+            with open(path) as f:
+                got.append(json.load(f)["validation_successes"])
+    print(f"time to quality (peg full validation {' / '.join(map(str, QUALITY))} of 50): "
+          f"{BASELINE} {QUALITY_STEPS} steps = {minutes['quality']:.1f} min; now "
+          f"{minutes['now']:.1f} min (x{minutes['quality'] / minutes['now']:.2f}), where its "
+          f"records give {' / '.join(map(str, got)) or 'nothing yet'} "
+          f"({QUALITY_RECORDS.format(seed='*')})")
 
 
 # ----------------------------------------------------------------------------- envs
@@ -638,7 +677,8 @@ def main(argv=None):
                             "video", "certificate", "worker"))
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--worker", default="step", choices=("step", "policy-cached", "policy-plain"),
+    p.add_argument("--worker", default="step",
+                   choices=("step", "recipe", "policy-cached", "policy-plain"),
                    help=argparse.SUPPRESS)
     p.add_argument("--code", help=argparse.SUPPRESS)
     p.add_argument("--threads", type=int, default=1,

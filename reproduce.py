@@ -29,8 +29,8 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS_DIR = "results"
 SEEDS = (42, 43, 44)  # training seeds; 42 is train.py's default
-VARIANT_ORDER = ("rgb", "naive", "videoclean", "full", "force_only", "bias_only",
-                 "no_videoclean")  # the paper's ladder, then the components
+VARIANT_ORDER = ("rgb", "naive", "videoclean", "full", "gated", "force_only", "bias_only",
+                 "no_videoclean")  # the paper's ladder, the remedy, then the components
 EVAL_TRIALS, VAL_TRIALS = 100, 50
 RELIANCE_PAIRS = 12
 PAIRS = (("full", "rgb"), ("videoclean", "naive"), ("naive", "rgb"), ("full", "videoclean"),
@@ -607,14 +607,16 @@ def grip_by_noise(ckpt_path, episodes, sigmas=(0.95, 0.8, 0.6, 0.4, 0.2, 0.05), 
         picked += (lo + torch.nonzero(has).flatten()).tolist()
     if not picked:
         return {"task": task, "variant": cfg.variant, "ckpt": ckpt_path, "windows": 0}
-    seen, spy = [], model._weighted
+    import tactile_wam
 
-    def capture(pred, target, weight, valid, name, logs, emphasis=None):
-        if name == "action":
+    seen, spy = [], tactile_wam.weighted_mse
+
+    def capture(pred, target, weight, valid, blocks):
+        if pred.ndim == 3:  # the actions (B, K, D_a); latents are 5-D
             seen.append(pred)
-        return spy(pred, target, weight, valid, name, logs, emphasis)
+        return spy(pred, target, weight, valid, blocks)
 
-    model._weighted, out = capture, {}
+    tactile_wam.weighted_mse, out = capture, {}
     gen = torch.Generator().manual_seed(0)
     levels = model.schedule.sigmas
     batches = [data.batch(picked[lo:lo + 64]) for lo in range(0, len(picked), 64)]
@@ -641,7 +643,7 @@ def grip_by_noise(ckpt_path, episodes, sigmas=(0.95, 0.8, 0.6, 0.4, 0.2, 0.05), 
             out[f"{float(levels[level]):.2f}"] = grip_events(
                 torch.cat(made), torch.cat(changes), torch.cat(oks))
     finally:
-        model._weighted = spy
+        tactile_wam.weighted_mse = spy
     return {"task": task, "variant": cfg.variant, "ckpt": ckpt_path, "windows": len(picked),
             "episodes": episodes, "draws": draws, "by_sigma": out}
 

@@ -102,8 +102,11 @@ class Config:
                              f"({self.frames_per_block}), got {self.actions_per_block=}")
         if not 1 <= self.execute <= self.actions_per_block:
             raise ValueError(f"execute must be in 1..{self.actions_per_block}, got {self.execute=}")
-        if not 0 <= self.touch_dropout < 1:
-            raise ValueError(f"touch_dropout must be in [0, 1), got {self.touch_dropout=}")
+        if not 0 <= self.touch_dropout < 1 or (self.touch_dropout and not self.parts.tactile):
+            raise ValueError(f"touch_dropout must be in [0, 1), and 0 without touch, got "
+                             f"{self.touch_dropout=} for {self.variant=}")
+        if self.parts.gate and min(self.bias_alpha, self.bias_max) <= 0:  # the gate reads b_c > 0
+            raise ValueError(f"the gate needs bias_alpha, bias_max > 0, got {self.bias_alpha=}")
         if self.attention not in ("sdpa", "flex"):
             raise ValueError(f"attention must be 'sdpa' or 'flex', got {self.attention=}")
 
@@ -687,8 +690,8 @@ class TactileWAM(nn.Module):
                   "tactile": (*lat, *cfg.latent_hw(cfg.tactile_size))}
         for key in shapes if cfg.parts.tactile else ("video", "action"):
             noise[key] = torch.randn(shapes[key], generator=streams[key])
-        if cfg.touch_dropout and not sampling:  # after the levels, so other draws stay put
-            noise["touch_keep"] = torch.rand(batch_size, generator=streams["level"]) >= \
+        if cfg.touch_dropout and not sampling:  # its own stream: the other draws stay put
+            noise["touch_keep"] = torch.rand(batch_size, generator=streams["touch"]) >= \
                 cfg.touch_dropout
         return noise
 
@@ -722,7 +725,8 @@ class TactileWAM(nn.Module):
             if len(touch) < 2:
                 touch = self.touch_targets(batch["tactile"], batch["tactile_prev"])
             bias = touch["touch_bias"]
-            inputs["touch_shown"] = self.touch_shown(bias, clean, noise.get("touch_keep"))
+            keep = noise.get("touch_keep") if self.training else None  # dropout trains only
+            inputs["touch_shown"] = self.touch_shown(bias, clean, keep)
         v = self.denoise(self.layout, inputs, self.layout.levels(sigma * cfg.train_levels),
                          self.text_context(batch["text_tokens"].to(dev)), self.rope,
                          self.attention_mask(self.layout, self.mask, bias))

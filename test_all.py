@@ -817,15 +817,16 @@ def test_proxy_loss_is_on_phi_over_its_spread(monkeypatch):
     model = _perturb(TactileWAM(cfg))
     batch, noise = example_batch(cfg), _fixed_noise(model)
     batch.update(model.touch_targets(batch["tactile"], batch["tactile_prev"]))
-    _, raw = model.loss(batch, noise=noise)
     seen, loss = [], proxy.proxy_loss
     monkeypatch.setattr(proxy, "proxy_loss", lambda *a: seen.append(a) or loss(*a))
+    _, raw = model.loss(batch, noise=noise)
     scale = torch.arange(1.0, 7.0)
     model.proxy_scale.copy_(scale)
     _, logs = model.loss(batch, noise=noise)
-    f_hat, f_star, _ = seen[0]
+    (raw_hat, raw_star, _), (f_hat, f_star, _) = seen
+    assert torch.equal(raw_star, batch["tactile_proxy"])
     assert torch.equal(f_star, batch["tactile_proxy"] / scale)
-    assert logs["proxy"] == pytest.approx(loss(f_hat, f_star, seen[0][2]).item())
+    assert torch.allclose(f_hat * scale, raw_hat, rtol=1e-5, atol=1e-9)
     assert logs["proxy"] < raw["proxy"] and logs["video"] == raw["video"]
 
 
@@ -853,17 +854,64 @@ def test_gate_shows_touch_history_only_where_its_block_bias_is_positive():
     assert torch.equal(per_latent[~hidden], shown.unflatten(1, (5, -1))[~hidden])
 
 
-def test_touch_dropout_draws_after_every_other_draw():
-    plain = TactileWAM(Config.preset("tiny"))
-    dropped = TactileWAM(Config.preset("tiny", touch_dropout=0.5))
-    from train import noise_streams
+def test_touch_dropout_draws_from_its_own_stream_and_trains_only():
+    from train import draw_step, noise_streams
 
-    a, b = plain.draw_noise(256, noise_streams(0)), dropped.draw_noise(256, noise_streams(0))
-    assert set(b) - set(a) == {"touch_keep"} and all(torch.equal(a[k], b[k]) for k in a)
-    assert 0.35 < b["touch_keep"].float().mean() < 0.65
+    plain = TactileWAM(Config.preset("tiny"))
+    dropped = TactileWAM(Config.preset("tiny", touch_dropout=0.2))
+    a, b = noise_streams(0), noise_streams(0)
+    for _ in range(3):  # every later step's draws too, not only the first
+        (ia, na), (ib, nb) = draw_step(a, plain, 100, 512), draw_step(b, dropped, 100, 512)
+        assert ia == ib and set(nb) - set(na) == {"touch_keep"}
+        assert all(torch.equal(na[k], nb[k]) for k in na)
+        assert 0.72 < nb["touch_keep"].float().mean() < 0.88  # P(keep) = 0.8
     assert "touch_keep" not in dropped.draw_noise(2, sampling=True)
-    with pytest.raises(ValueError, match="touch_dropout"):
-        Config.preset("tiny", touch_dropout=1.0)
+    cfg = Config.preset("tiny", variant="gated", touch_dropout=0.5)
+    model = _perturb(TactileWAM(cfg))
+    batch, noise = example_batch(cfg), _fixed_noise(model)
+    noise["touch_keep"] = torch.tensor([False, False])
+    model.eval()  # an analysis of a trained model sees its touch
+    assert model.loss(batch, noise=noise)[1] == model.loss(
+        batch, noise={k: v for k, v in noise.items() if k != "touch_keep"})[1]
+    model.train()
+    assert model.loss(batch, noise=noise)[1] != model.loss(
+        batch, noise={k: v for k, v in noise.items() if k != "touch_keep"})[1]
+    for bad in (dict(touch_dropout=1.0), dict(touch_dropout=0.1, variant="rgb"),
+                dict(variant="gated", bias_alpha=0.0)):
+        with pytest.raises(ValueError, match="touch_dropout|gate"):
+            Config.preset("tiny", **bad)
+
+
+@pytest.mark.parametrize("use_cache", [True, False])
+def test_gated_policy_does_not_see_touch_history_without_a_contact_change(use_cache):
+    # The gel before block 1 unchanged (tactile_prev = frame 0): b_1 = 0, so the gated model's
+    # actions must not depend on what the gel shows, while full's do.
+    actions = {}
+    for variant in ("gated", "full"):
+        cfg = Config.preset("tiny", variant=variant)
+        model = _perturb(TactileWAM(cfg)).eval()
+        batch = example_batch(cfg, seed=3)
+        for i in (0, 1):
+            gel = batch["tactile"][:, i : i + 1]
+            obs = {"video": batch["video"][:, :1], "tactile": gel, "tactile_prev": gel[:, 0],
+                   "state": batch["state"][:, 0], "text_tokens": batch["text_tokens"]}
+            noise = model.draw_noise(2, torch.Generator().manual_seed(5), sampling=True)
+            out = model.sample(obs, 1, steps=2, use_cache=use_cache, noise=noise)
+            assert out["bias"].eq(0).all()
+            actions[variant, i] = out["action_normalized"]
+    assert torch.equal(actions["gated", 0], actions["gated", 1])
+    assert not torch.allclose(actions["full", 0], actions["full", 1])
+
+
+def test_training_gates_the_history_as_touch_shown_says(monkeypatch):
+    cfg = Config.preset("tiny", variant="gated")
+    model = _perturb(TactileWAM(cfg))
+    batch, noise = example_batch(cfg, seed=3), _fixed_noise(model)
+    seen, embed = [], model.embed_tokens
+    monkeypatch.setattr(model, "embed_tokens", lambda l, i, t: seen.append(i) or embed(l, i, t))
+    model.loss(batch, noise=noise)
+    bias = model.touch_targets(batch["tactile"], batch["tactile_prev"])["touch_bias"]
+    assert torch.equal(seen[0]["touch_shown"], model.touch_shown(bias, 1 + (cfg.blocks - 1)))
 
 
 def test_dtype_is_fp32_where_the_cpu_lacks_native_bf16(monkeypatch):

@@ -137,8 +137,10 @@ def noise_streams(seed: int) -> dict:
     samples in the same order with the same levels and video and action noise (paired
     ablations); a single generator would shift every draw after the first tactile noise.
     """
-    return {name: torch.Generator().manual_seed(seed * len(NOISE_STREAMS) + i)
-            for i, name in enumerate(NOISE_STREAMS)}
+    streams = {name: torch.Generator().manual_seed(seed * len(NOISE_STREAMS) + i)
+               for i, name in enumerate(NOISE_STREAMS)}
+    # touch_dropout's draws, seeded apart so the five streams above keep their seeds.
+    return {**streams, "touch": torch.Generator().manual_seed((1 << 40) + seed)}
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -366,7 +368,7 @@ class Windows:
 
 
 def proxy_spread(f_star: torch.Tensor) -> torch.Tensor:
-    """Each of Phi's six numbers' standard deviation over the windows' transitions (N, C, n, 6):
+    """Each of Phi's six numbers' standard deviation over transitions (..., 6) of the windows:
     L_proxy on F / spread makes 0.05 L_proxy a term of the loss, where raw Phi (about 3e-4 on
     64 x 32 mosaics) left it at 1e-7 of it."""
     return f_star.flatten(0, -2).double().std(0).clamp(min=1e-8).float()
@@ -524,8 +526,8 @@ def load_training_state(model, opt, ema: dict, ckpt: dict, fsdp: bool):
     from torch.distributed.checkpoint.state_dict import StateDictOptions, set_state_dict
     from torch.distributed.tensor import distribute_tensor
 
-    set_state_dict(model, opt, model_state_dict=ckpt["model"], optim_state_dict=ckpt["optimizer"],
-                   options=StateDictOptions(full_state_dict=True))
+    set_state_dict(model, opt, model_state_dict=with_unit_proxy_scale(model, ckpt["model"]),
+                   optim_state_dict=ckpt["optimizer"], options=StateDictOptions(full_state_dict=True))
     for k, v in ema.items():
         v.copy_(distribute_tensor(ckpt["ema"][k], v.device_mesh, v.placements))
 
@@ -733,7 +735,10 @@ def main(argv=None):
     data = Windows(episodes, cfg, stats, cfg.text_len)
     data.encode_all(model)
     if cfg.parts.proxy_loss:  # the paper is silent on Phi's scale: its spread on these demos
-        model.proxy_scale.copy_(proxy_spread(data.precomputed["tactile_proxy"]))
+        valid = torch.stack([torch.from_numpy(t + data.stride * np.arange(1, cfg.frames)
+                                              < len(data.episodes[e]["rgb"]))
+                             for e, t in data.index])  # transitions into frames past the end: 0
+        model.proxy_scale.copy_(proxy_spread(data.precomputed["tactile_proxy"].flatten(1, 2)[valid]))
         log0(f"proxy scale (std of F* per dim): {model.proxy_scale.tolist()}")
 
     # 4. The distributed wrapper, then optimiser, schedule and EMA over the (sharded) weights.
@@ -782,7 +787,13 @@ def main(argv=None):
             plot_losses(history, os.path.join(run_dir, "loss.png"))
 
     # 5. The training loop: one flat loop, a fixed log line.
-    dtype = compute_dtype(args.dtype, model, data, args.batch_size // world, device)
+    resumed = step and ckpt["args"].get("dtype_used")  # a resumed run keeps its dtype
+    dtype = (getattr(torch, resumed.removeprefix("torch.")) if resumed else
+             compute_dtype(args.dtype, model, data, args.batch_size // world, device))
+    if world > 1 and device.type == "cpu":  # every rank takes rank 0's timing
+        flag = torch.tensor([dtype == torch.bfloat16])
+        dist.broadcast(flag, 0)
+        dtype = torch.bfloat16 if flag.item() else torch.float32
     args.dtype_used = str(dtype)  # saved with the checkpoint's args
     log0(f"autocast dtype: {dtype} (--dtype {args.dtype})")
     autocast = torch.autocast(device.type, dtype=dtype, enabled=dtype != torch.float32)
