@@ -917,7 +917,7 @@ def test_training_gates_the_history_as_touch_shown_says(monkeypatch):
 def test_dtype_is_fp32_where_the_cpu_lacks_native_bf16(monkeypatch):
     import train
 
-    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
     cpu = torch.device("cpu")
     assert train.compute_dtype("auto", None, None, 8, cpu) == torch.float32
     assert train.compute_dtype("bfloat16", None, None, 8, cpu) == torch.bfloat16

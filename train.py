@@ -463,29 +463,28 @@ def make_optimizer(model: torch.nn.Module, lr: float, fused: bool = True) -> tor
 
 def compute_dtype(choice: str, model: TactileWAM, data: Windows, batch_size: int,
                   device: torch.device) -> torch.dtype:
-    """--dtype: bf16 on CUDA; on a CPU only where oneDNN runs bf16 natively and three timed
-    forward-backward passes on a batch are 10 % faster in it than in fp32. On this project's
-    AVX512 machine bf16 matmuls are 4x faster, yet the tiny step is 1.3x slower (the casts)."""
+    """--dtype: bf16 on CUDA; on a CPU only with AMX tiles (native bf16 matmuls) and where
+    forward-backward passes on a batch, timed in turns, are 20 % faster in it than in fp32.
+    This project's 2-core AMX machine runs 2048^3 bf16 matmuls 4x faster, yet the tiny step
+    1.3x slower (the casts of small ops); an AVX2 CPU emulates bf16 matmuls 100x slower."""
     if choice != "auto":
         return getattr(torch, choice)
     if device.type == "cuda":
         return torch.bfloat16
-    if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+    if not torch.cpu._is_amx_tile_supported():
         return torch.float32
     batch = data.batch(range(min(batch_size, len(data))))
     noise = model.draw_noise(len(batch["action"]), torch.Generator().manual_seed(0))
-
-    def seconds(dtype):
-        times = []
-        for _ in range(4):
+    times = {torch.float32: [], torch.bfloat16: []}
+    for _ in range(6):  # in turns, so a busy machine slows both alike
+        for dtype, kept in times.items():
             start = time.perf_counter()
             with torch.autocast("cpu", dtype=dtype, enabled=dtype != torch.float32):
                 model(batch, noise=noise)[0].backward()
-            times.append(time.perf_counter() - start)
-        model.zero_grad(set_to_none=True)
-        return min(times[1:])
-    fp32, bf16 = seconds(torch.float32), seconds(torch.bfloat16)
-    return torch.bfloat16 if bf16 < 0.9 * fp32 else torch.float32
+            kept.append(time.perf_counter() - start)
+    model.zero_grad(set_to_none=True)
+    fp32, bf16 = (float(np.median(t[1:])) for t in times.values())
+    return torch.bfloat16 if bf16 < 0.8 * fp32 else torch.float32
 
 
 @torch.no_grad()
