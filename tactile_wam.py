@@ -73,6 +73,7 @@ class Config:
     lambda_tactile: float = 1.0  # lambda_tau of eq:total_loss; the paper gives no value
     lambda_proxy: float = 0.05  # eq:force_loss
     touch_dropout: float = 0.0  # not in the paper: P(a sample's touch history is hidden)
+    proxy_normalized: bool = False  # L_proxy on Phi / its spread on the demos (paper silent)
     # touch-aware bias (eq:force_score, eq:bias_map): the paper gives no values; these suit the
     # tiny preset's Phi (64 x 32 mosaics, anchors 4 frames apart), not derived for the full one
     bias_alpha: float = 2.0
@@ -513,7 +514,7 @@ class TactileWAM(nn.Module):
             self.tactile_head = nn.Linear(d, 4 * z)
         if parts.gate or cfg.touch_dropout:  # what hidden touch history is shown as
             self.no_contact = nn.Parameter(torch.zeros(d))
-        if parts.proxy_loss:  # Phi's spread on the demos (train.py), so L_proxy weighs in at O(1)
+        if parts.proxy_loss:  # Phi's spread on the demos (train.py), for proxy_normalized
             self.register_buffer("proxy_scale", torch.ones(6))
         self.action_embedding = nn.Linear(cfg.action_dim, d)
         self.action_time = nn.Sequential(nn.Linear(2 * d, d), nn.SiLU(), nn.Linear(d, d))
@@ -736,8 +737,8 @@ class TactileWAM(nn.Module):
         if parts.proxy_loss:  # transition k (frame k - 1 -> k) is valid when frame k is
             x0_hat = predict_x0(inputs["tactile"], v["tactile"], s_lat)
             f_hat = proxy.predicted_proxy(self.vae, zt, x0_hat, c, lpb)
-            losses["proxy"] = proxy.proxy_loss(f_hat / self.proxy_scale,
-                                               touch["tactile_proxy"] / self.proxy_scale,
+            scale = self.proxy_scale if cfg.proxy_normalized else 1.0
+            losses["proxy"] = proxy.proxy_loss(f_hat / scale, touch["tactile_proxy"] / scale,
                                                frame_valid[:, 1:].unflatten(1, (c, -1)))
         lambdas = {"video": 1, "action": 1, "tactile": cfg.lambda_tactile,
                    "proxy": cfg.lambda_proxy}

@@ -813,7 +813,7 @@ def test_proxy_spread_is_the_std_of_each_of_phis_numbers():
 
 
 def test_proxy_loss_is_on_phi_over_its_spread(monkeypatch):
-    cfg = Config.preset("tiny")
+    cfg = Config.preset("tiny", proxy_normalized=True)
     model = _perturb(TactileWAM(cfg))
     batch, noise = example_batch(cfg), _fixed_noise(model)
     batch.update(model.touch_targets(batch["tactile"], batch["tactile_prev"]))
@@ -828,6 +828,8 @@ def test_proxy_loss_is_on_phi_over_its_spread(monkeypatch):
     assert torch.equal(f_star, batch["tactile_proxy"] / scale)
     assert torch.allclose(f_hat * scale, raw_hat, rtol=1e-5, atol=1e-9)
     assert logs["proxy"] < raw["proxy"] and logs["video"] == raw["video"]
+    model.cfg.proxy_normalized = False  # the default: raw Phi, whatever the fitted spread
+    assert model.loss(batch, noise=noise)[1] == raw
 
 
 def test_gate_shows_touch_history_only_where_its_block_bias_is_positive():
