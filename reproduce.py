@@ -86,6 +86,13 @@ def eval_successes(path) -> list:
         return [t["success"] for t in json.load(f)["results"]]
 
 
+def recipe(ckpt_path) -> dict:
+    """What a run trained with: train.py's arguments that set the recipe, and its dtype."""
+    args = torch.load(ckpt_path, map_location="cpu", weights_only=False)["args"]
+    keys = ("steps", "batch_size", "lr", "episodes", "vae_steps", "ema", "set", "dtype_used")
+    return {k: args.get(k) for k in keys}
+
+
 def one_run(task, variant, seed, opts):
     """Train, evaluate and probe one run (each in a one-thread subprocess); write its record."""
     out = record_path(task, variant, seed, opts.results)
@@ -95,7 +102,7 @@ def one_run(task, variant, seed, opts):
     run_dir = os.path.join("runs", name)
     os.makedirs(run_dir, exist_ok=True)
     log = os.path.join(run_dir, "reproduce.log")
-    py, commit = sys.executable, code_commit()  # the code as the run starts
+    py, commit, start = sys.executable, code_commit(), time.time()  # the code as it starts
     run([py, os.path.join(HERE, "train.py"), "--tiny", "--tasks", task, "--variant", variant,
          "--seed", str(seed), "--name", name, "--threads", "1", "--resume", *opts.train_args],
         log)
@@ -124,7 +131,8 @@ def one_run(task, variant, seed, opts):
               "eval_seeds": "eval.EVAL_SEED_BASE + i", "eval": evals["eval"],
               "validation": evals["validation"], "reliance": reliance,
               "execute": "the preset's (tiny: 2)", "weights": "raw", "ckpt": ckpt,
-              "commit": commit}
+              "commit": commit, "recipe": recipe(ckpt),
+              "wall_minutes": round((time.time() - start) / 60, 1)}
     os.makedirs(os.path.dirname(out), exist_ok=True)
     tmp = out + ".tmp"
     with open(tmp, "w") as f:
@@ -141,6 +149,9 @@ def sweep(opts):
         [n for n, t in TASKS.items() if not t.needs_touch])
     runs = plan(tasks, opts.variants.split(","), opts.seeds)
     todo = [r for r in runs if not os.path.exists(record_path(*r, root=opts.results))]
+    if todo and code_commit().endswith("+dirty") and not opts.small:
+        raise SystemExit("commit the code first: every record names the clean commit that "
+                         "made it (uncommitted changes outside results/)")
     print(f"{len(runs) - len(todo)} of {len(runs)} runs already done; {opts.workers} workers",
           flush=True)
     deadline = time.time() + 60 * opts.budget_min if opts.budget_min else None
