@@ -245,12 +245,13 @@ def model_speed(args):
 # successes of 50 at training seeds 42 / 43 / 44 (NOTES.md, the 12000-step sweep).
 QUALITY_STEPS, QUALITY = 12000, (30, 29, 38)
 BASELINE_DEFAULT = dict(steps=6000, batch_size=8)
-QUALITY_RECORDS = "results/choices/peg-full-s{seed}-default.json"
+QUALITY_RECORDS = "results/choices/peg-full-s{seed}-default-*.json"  # one per commit
 
 
 def time_to_quality(now_ms: float, base_ms: float):
     """Each code's default training step (its batch, 2 threads) times the steps it trains, and
     the validation successes of the default recipe's records at seeds 42-44 against QUALITY."""
+    import glob
     import json
 
     from train import TRAIN_DEFAULTS
@@ -265,10 +266,10 @@ def time_to_quality(now_ms: float, base_ms: float):
           f"(x{minutes[BASELINE] / minutes['now']:.2f})")
     got = []
     for seed in (42, 43, 44):
-        path = QUALITY_RECORDS.format(seed=seed)
-        if os.path.exists(path):
+        for path in sorted(glob.glob(QUALITY_RECORDS.format(seed=seed))):
             with open(path) as f:
-                got.append(json.load(f)["validation_successes"])
+                r = json.load(f)
+            got.append(f"s{seed} {r['validation_successes']} ({r['commit']})")
     print(f"time to quality (peg full validation {' / '.join(map(str, QUALITY))} of 50): "
           f"{BASELINE} {QUALITY_STEPS} steps = {minutes['quality']:.1f} min; now "
           f"{minutes['now']:.1f} min (x{minutes['quality'] / minutes['now']:.2f}), where its "
