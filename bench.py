@@ -264,17 +264,19 @@ def time_to_quality(now_ms: float, base_ms: float):
           f"{now_ms:.1f} ms = {minutes['now']:.1f} min; {BASELINE} {BASELINE_DEFAULT['steps']} "
           f"steps of batch 8 x {base_ms:.1f} ms = {minutes[BASELINE]:.1f} min "
           f"(x{minutes[BASELINE] / minutes['now']:.2f})")
-    got = []
+    got, best = [], {}
     for seed in (42, 43, 44):
         for path in sorted(glob.glob(QUALITY_RECORDS.format(seed=seed))):
             with open(path) as f:
                 r = json.load(f)
             got.append(f"s{seed} {r['validation_successes']} ({r['commit']})")
-    print(f"time to quality (peg full validation {' / '.join(map(str, QUALITY))} of 50): "
-          f"{BASELINE} {QUALITY_STEPS} steps = {minutes['quality']:.1f} min; now "
-          f"{minutes['now']:.1f} min (x{minutes['quality'] / minutes['now']:.2f}), where its "
-          f"records give {' / '.join(map(str, got)) or 'nothing yet'} "
-          f"({QUALITY_RECORDS.format(seed='*')})")
+            best[seed] = max(best.get(seed, 0), r["validation_successes"])
+    reached = all(best.get(seed, -1) >= q for seed, q in zip((42, 43, 44), QUALITY))
+    now_text = (f"{minutes['now']:.1f} min (x{minutes['quality'] / minutes['now']:.2f})"
+                if reached else "not reached at its default")
+    print(f"time to quality (peg full validation {' / '.join(map(str, QUALITY))} of 50 at seeds "
+          f"42-44): {BASELINE} {QUALITY_STEPS} steps = {minutes['quality']:.1f} min; now "
+          f"{now_text}; records {', '.join(got) or 'none'} ({QUALITY_RECORDS.format(seed='*')})")
 
 
 # ----------------------------------------------------------------------------- envs
