@@ -203,8 +203,8 @@ def model_speed(args):
     codes = {"now": here, BASELINE: checkout(BASELINE, tmp), REFERENCE: checkout(REFERENCE, tmp)}
     arms = [("step", c, 1, "full") for c in codes] + [("step", "now", 2, "full")] + \
         [("step", c, 1, v) for v in ("naive", "rgb") for c in ("now", BASELINE)] + \
-        [(w, c, 1, "full") for w in ("policy-cached", "policy-plain") for c in ("now", BASELINE)] + \
-        [("recipe", c, 2, "full") for c in ("now", BASELINE)]
+        [(w, c, 1, "full") for w in ("policy-cached", "policy-plain")
+         for c in ("now", BASELINE)] + [("recipe", c, 2, "full") for c in ("now", BASELINE)]
     results = {arm: [] for arm in arms}
     for _ in range(args.rounds):
         for arm in arms:

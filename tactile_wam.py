@@ -514,7 +514,7 @@ class TactileWAM(nn.Module):
             self.tactile_head = nn.Linear(d, 4 * z)
         if parts.gate or cfg.touch_dropout:  # what hidden touch history is shown as
             self.no_contact = nn.Parameter(torch.zeros(d))
-        if parts.proxy_loss:  # Phi's spread on the demos (train.py), for proxy_normalized
+        if parts.proxy_loss:  # Phi's spread on the demos, fitted by train.py if proxy_normalized
             self.register_buffer("proxy_scale", torch.ones(6))
         self.action_embedding = nn.Linear(cfg.action_dim, d)
         self.action_time = nn.Sequential(nn.Linear(2 * d, d), nn.SiLU(), nn.Linear(d, d))
@@ -664,7 +664,9 @@ class TactileWAM(nn.Module):
             return None
         j = torch.arange(latents, device=bias.device)  # latent j ends at anchor ceil(j / L)
         block = (j + self.cfg.latents_per_block - 1) // self.cfg.latents_per_block
-        shown = bias[:, block] > 0 if self.cfg.parts.gate else torch.ones_like(bias[:, block] > 0)
+        shown = bias[:, block] > 0  # with dropout alone, every latent of a kept sample
+        if not self.cfg.parts.gate:
+            shown = torch.ones_like(shown)
         return shown if keep is None else shown & keep.to(bias.device)[:, None]
 
     def attention_mask(self, layout, mask, bias=None):

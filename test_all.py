@@ -2274,3 +2274,25 @@ def test_episodes_leave_a_learned_policy_time(name):
     for seed in range(3):
         success, steps, _ = bench.rollout(env, seed)
         assert success and steps <= env.max_steps / 1.3, (seed, steps, env.max_steps)
+
+
+def test_windows_frame_valid_is_what_each_batch_says():
+    import train
+
+    cfg = Config.preset("tiny")
+    rng = np.random.default_rng(0)
+
+    def episode(n):
+        return {"rgb": rng.integers(0, 255, (n, 32, 64, 3), dtype=np.uint8),
+                "tactile": rng.integers(0, 255, (n, 32, 64, 3), dtype=np.uint8),
+                "action": rng.normal(size=(n, cfg.action_dim)).astype(np.float32),
+                "action_mask": np.ones(cfg.action_dim, bool),
+                "state_mask": np.ones(cfg.action_dim, bool),
+                "state": rng.normal(size=(n, cfg.action_dim)).astype(np.float32),
+                "instruction": "insert the peg"}
+    episodes = [episode(5), episode(12)]
+    stats = train.fit_normalization(episodes)
+    data = train.Windows(episodes, cfg, stats, cfg.text_len)
+    valid = data.frame_valid()
+    assert valid.shape == (len(data), cfg.frames) and not valid.all() and valid.any()
+    assert torch.equal(valid, data.batch(range(len(data)))["frame_valid"])

@@ -313,10 +313,19 @@ class Windows:
     def __len__(self):
         return len(self.index)
 
+    def _steps(self, t: int) -> np.ndarray:
+        """The control steps of a window's frames, one every `stride` from t."""
+        return t + self.stride * np.arange(self.cfg.frames)
+
+    def frame_valid(self) -> torch.Tensor:
+        """(windows, frames) bool: the frame lies inside its episode (batch()'s frame_valid)."""
+        return torch.from_numpy(np.stack([self._steps(t) < len(self.episodes[e]["rgb"])
+                                          for e, t in self.index]))
+
     def _one(self, e: int, t: int) -> dict:
         cfg, ep = self.cfg, self.episodes[e]
         n_obs, n_act = len(ep["rgb"]), len(ep["action"])
-        steps = t + self.stride * np.arange(cfg.frames)
+        steps = self._steps(t)
         frames = np.minimum(steps, n_obs - 1)
         prev = max(t - self.stride * cfg.frames_per_block, 0)
         acts = t + np.arange(cfg.actions)
@@ -526,7 +535,8 @@ def load_training_state(model, opt, ema: dict, ckpt: dict, fsdp: bool):
     from torch.distributed.tensor import distribute_tensor
 
     set_state_dict(model, opt, model_state_dict=with_unit_proxy_scale(model, ckpt["model"]),
-                   optim_state_dict=ckpt["optimizer"], options=StateDictOptions(full_state_dict=True))
+                   optim_state_dict=ckpt["optimizer"],
+                   options=StateDictOptions(full_state_dict=True))
     for k, v in ema.items():
         v.copy_(distribute_tensor(ckpt["ema"][k], v.device_mesh, v.placements))
 
@@ -733,11 +743,10 @@ def main(argv=None):
         getattr(model, key).copy_(torch.as_tensor(value, dtype=torch.float32))
     data = Windows(episodes, cfg, stats, cfg.text_len)
     data.encode_all(model)
-    if cfg.parts.proxy_loss:  # the paper is silent on Phi's scale: its spread on these demos
-        valid = torch.stack([torch.from_numpy(t + data.stride * np.arange(1, cfg.frames)
-                                              < len(data.episodes[e]["rgb"]))
-                             for e, t in data.index])  # transitions into frames past the end: 0
-        model.proxy_scale.copy_(proxy_spread(data.precomputed["tactile_proxy"].flatten(1, 2)[valid]))
+    if cfg.parts.proxy_loss and cfg.proxy_normalized:  # the paper is silent on Phi's scale
+        valid = data.frame_valid()[:, 1:]  # transitions into frames past the end are Phi = 0
+        f_star = data.precomputed["tactile_proxy"].flatten(1, 2)[valid]
+        model.proxy_scale.copy_(proxy_spread(f_star))
         log0(f"proxy scale (std of F* per dim): {model.proxy_scale.tolist()}")
 
     # 4. The distributed wrapper, then optimiser, schedule and EMA over the (sharded) weights.
