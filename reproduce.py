@@ -89,7 +89,8 @@ def eval_successes(path) -> list:
 def recipe(ckpt_path) -> dict:
     """What a run trained with: train.py's arguments that set the recipe, and its dtype."""
     args = torch.load(ckpt_path, map_location="cpu", weights_only=False)["args"]
-    keys = ("steps", "batch_size", "lr", "episodes", "vae_steps", "ema", "set", "dtype_used")
+    keys = ("steps", "batch_size", "lr", "episodes", "vae_steps", "vae_phi", "ema", "set",
+            "dtype_used")
     return {k: args.get(k) for k in keys}
 
 

@@ -25,6 +25,7 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from tqdm import tqdm
 
+import proxy
 from tactile_wam import (VARIANTS, WAN_BACKBONE, Config, TactileWAM, normalize, to_unit,
                          vae_input)
 
@@ -32,9 +33,11 @@ SEED = 42
 DATA_DIR = "data"
 # What a preset trains by default; every value can be overridden on the command line.
 TRAIN_DEFAULTS = {
-    "tiny": dict(episodes=200, steps=6000, batch_size=8, lr=1e-3, vae_steps=600, ema=0.999),
+    "tiny": dict(episodes=200, steps=6000, batch_size=8, lr=1e-3, vae_steps=600, vae_phi=0.0,
+                 ema=0.999),
     # App. B: 8 GPUs x micro-batch 1 = a global batch of 8.
-    "full": dict(episodes=800, steps=60000, batch_size=8, lr=1e-5, vae_steps=0, ema=0.9999),
+    "full": dict(episodes=800, steps=60000, batch_size=8, lr=1e-5, vae_steps=0, vae_phi=0.0,
+                 ema=0.9999),
 }
 
 
@@ -397,22 +400,44 @@ def fit_normalization(episodes: list) -> dict:
 # ----------------------------------------------------------------------------- VAE
 
 
-def pretrain_vae(model: TactileWAM, episodes: list, steps: int, path: str, seed: int):
-    """Train the VAE stand-in on RGB clips and tactile mosaics alike, cache it, then freeze."""
+def clip_phi(x: torch.Tensor) -> torch.Tensor:
+    """VAE-space mosaic clips (B, 3, T, H, W) in [-1, 1] -> Phi of each transition (B, T-1, 6)."""
+    unit = (x.transpose(1, 2) + 1) / 2
+    return proxy.phi(unit[:, :-1], unit[:, 1:])
+
+
+def tactile_phi_spread(episodes: list, cfg: Config, rng, clips: int = 256) -> torch.Tensor:
+    """Each of Phi's six numbers' spread over frame transitions of random demo clips."""
+    out = []
+    for _ in range(clips):
+        ep = episodes[rng.integers(len(episodes))]
+        t = rng.integers(max(1, len(ep["tactile"]) - cfg.frames + 1))
+        x = torch.from_numpy(np.moveaxis(ep["tactile"][t : t + cfg.frames], -1, -3))
+        out.append(clip_phi(vae_input(to_unit(x, cfg.tactile_size)[None])))
+    return proxy_spread(torch.cat(out, 1))
+
+
+def pretrain_vae(model: TactileWAM, episodes: list, steps: int, path: str, seed: int,
+                 phi_weight: float = 0.0):
+    """Train the VAE stand-in on RGB clips and tactile mosaics alike, cache it, then freeze.
+    phi_weight > 0 adds SmoothL1 between Phi of the reconstructed and the true mosaics (each
+    over its spread on the demos): pixel losses alone blur the markers Phi reads."""
     vae, cfg = model.vae, model.cfg
     if os.path.exists(path):
         vae.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
         log0(f"loaded the pretrained VAE from {path}")
         return vae.freeze()
     rng = np.random.default_rng(seed)
+    spread = tactile_phi_spread(episodes, cfg, rng).to(model.device) if phi_weight else None
     opt = torch.optim.Adam(vae.parameters(), lr=2e-3)
     clip, bar = cfg.frames, tqdm(range(steps), desc="pretrain VAE",
                                  disable=dist.is_initialized() and dist.get_rank() > 0)
     for step in bar:
-        frames = []
+        frames, touch = [], []
         for _ in range(8):
             ep = episodes[rng.integers(len(episodes))]
             key = ("rgb", "tactile")[rng.integers(2)]
+            touch.append(key == "tactile")
             t = rng.integers(max(1, len(ep[key]) - clip + 1))
             idx = np.minimum(t + np.arange(clip), len(ep[key]) - 1)
             x = torch.from_numpy(np.moveaxis(ep[key][idx], -1, -3))
@@ -420,6 +445,9 @@ def pretrain_vae(model: TactileWAM, episodes: list, steps: int, path: str, seed:
         x = vae_input(torch.stack(frames).to(model.device))
         rec = vae.decode(vae.encode(x))
         loss = F.mse_loss(rec, x) + F.l1_loss(rec, x)  # reconstruction, on [-1, 1] frames
+        if phi_weight and any(touch):
+            rec_phi, x_phi = (clip_phi(v[torch.tensor(touch)]) / spread for v in (rec, x))
+            loss = loss + phi_weight * F.smooth_l1_loss(rec_phi, x_phi)
         for group in opt.param_groups:
             group["lr"] = 2e-3 * 0.5 * (1 + math.cos(math.pi * step / steps))
         opt.zero_grad()
@@ -584,6 +612,7 @@ def parse_args(argv=None):
     p.add_argument("--batch-size", type=int, help="global batch")
     p.add_argument("--lr", type=float)
     p.add_argument("--vae-steps", type=int, help="VAE stand-in pretraining steps")
+    p.add_argument("--vae-phi", type=float, help="weight of Phi's SmoothL1 in the VAE's loss")
     p.add_argument("--vae", metavar="PATH", help="a VAE stand-in state dict to freeze, instead "
                    "of pretraining one")
     p.add_argument("--init-from", metavar="PATH", help="a Wan2.2-TI2V-5B WanModel state dict "
@@ -722,16 +751,17 @@ def main(argv=None):
 
     vae_path = args.vae
     if vae_path is None:
-        tag = hashlib.sha1(json.dumps([tasks, envs.VERSION, args.episodes, args.seed,
-                                       args.vae_steps, cfg.latent_channels, cfg.spatial_factor,
-                                       cfg.vae_width, list(size)]).encode()).hexdigest()[:10]
+        key = [tasks, envs.VERSION, args.episodes, args.seed, args.vae_steps, cfg.latent_channels,
+               cfg.spatial_factor, cfg.vae_width, list(size)]
+        key += [args.vae_phi] if args.vae_phi else []  # the caches made before it keep their names
+        tag = hashlib.sha1(json.dumps(key).encode()).hexdigest()[:10]
         vae_path = os.path.join(DATA_DIR, f"vae-{args.preset}-{tag}.pt")
     if rank == 0:
-        pretrain_vae(model, episodes, args.vae_steps, vae_path, args.seed)
+        pretrain_vae(model, episodes, args.vae_steps, vae_path, args.seed, args.vae_phi)
     if world > 1:
         dist.barrier()
     if rank > 0:  # the other ranks load what rank 0 cached
-        pretrain_vae(model, episodes, args.vae_steps, vae_path, args.seed)
+        pretrain_vae(model, episodes, args.vae_steps, vae_path, args.seed, args.vae_phi)
     if args.init_from:
         missing, unexpected = load_wan_backbone(model, init_weights(args.init_from, model))
         log0(f"loaded the backbone from {args.init_from}: {len(missing)} missing keys "
