@@ -18,7 +18,8 @@ import proxy
 import tasks
 from tactile_wam import (PRESETS, VARIANTS, CausalVAE, Config, FlowSchedule, TactileWAM,
                          euler_step, interpolate, mosaic, normalize, patchify,
-                         predict_x0, rope_angles, unnormalize, unpatchify, velocity_target)
+                         predict_x0, rope_angles, unnormalize, unpatchify, vae_input,
+                         velocity_target)
 from train import check_batch, count_parameters, example_batch
 
 # ----------------------------------------------------------------------------- proxy Phi
@@ -810,6 +811,29 @@ def test_proxy_spread_is_the_std_of_each_of_phis_numbers():
     f = torch.randn(5, 2, 4, 6, generator=torch.Generator().manual_seed(0)) * torch.arange(1, 7)
     assert torch.allclose(train.proxy_spread(f), f.reshape(-1, 6).std(0))
     assert train.proxy_spread(torch.zeros(3, 1, 1, 6)).min() > 0  # never a division by zero
+
+
+def test_vae_phi_term_is_phi_of_consecutive_frames_on_touch_clips_only(monkeypatch, tmp_path):
+    import train
+
+    g = torch.Generator().manual_seed(0)
+    unit = torch.rand(2, 5, 3, 8, 16, generator=g)
+    assert torch.allclose(train.clip_phi(vae_input(unit)), proxy.phi(unit[:, :-1], unit[:, 1:]),
+                          atol=1e-6)
+    cfg = Config.preset("tiny")
+    rng = np.random.default_rng(0)
+    ep = {k: rng.integers(0, 256, (12, *cfg.image_size, 3), dtype=np.uint8)
+          for k in ("rgb", "tactile")}
+    ep["tactile"][:, 0] = 7  # a mark that tells touch clips from camera clips
+    seen, clip_phi = [], train.clip_phi
+    monkeypatch.setattr(train, "clip_phi", lambda x: seen.append(x) or clip_phi(x))
+    train.pretrain_vae(TactileWAM(cfg), [ep], 2, str(tmp_path / "plain.pt"), 0)
+    assert not seen
+    train.pretrain_vae(TactileWAM(cfg), [ep], 2, str(tmp_path / "phi.pt"), 0, phi_weight=1.0)
+    spread_calls, step_calls = seen[:256], seen[256:]
+    assert len(step_calls) == 4  # per step: Phi of the reconstruction and of the truth
+    marked = lambda x: torch.all(x[:, :, :, 0] == 7 / 255 * 2 - 1)
+    assert all(marked(x) for x in spread_calls + step_calls[1::2])
 
 
 def test_proxy_loss_is_on_phi_over_its_spread(monkeypatch):
