@@ -503,6 +503,30 @@ def held_out_windows(ckpt_path, episodes):
 
 
 @torch.no_grad()
+def proxy_floor(ckpt_path, episodes, every=3):
+    """What the proxy loss can reach through the run's frozen VAE: Phi of the decoded *true*
+    touch latents (predicted_proxy with the truth as x0_hat) against F*, each of Phi's numbers
+    over its spread on these windows, on every `every`-th window of `episodes` held-out demos.
+    floor: the SmoothL1 of a perfect latent prediction; zero: that of predicting Phi = 0;
+    corr and std_ratio: decoded against true, per number [ux_L, uy_L, div_L, ux_R, uy_R, div_R]."""
+    import proxy
+
+    model, _, data = held_out_windows(ckpt_path, episodes)
+    cfg, b = model.cfg, data.batch(list(range(0, len(data), every)))
+    zt = model.encode(b["tactile"], cfg.tactile_size)[0]
+    f_star = model.touch_targets(b["tactile"], b["tactile_prev"])["tactile_proxy"]
+    f = proxy.predicted_proxy(model.vae, zt, zt[:, :, 1:], cfg.blocks, cfg.latents_per_block)
+    valid = b["frame_valid"][:, 1:].unflatten(1, (cfg.blocks, -1))
+    spread = f_star[valid].std(0)
+    pairs = [torch.stack([f[valid][:, k], f_star[valid][:, k]]) for k in range(6)]
+    return {"ckpt": ckpt_path, "held_out_demos": episodes, "windows": len(zt),
+            "floor": round(proxy.proxy_loss(f / spread, f_star / spread, valid).item(), 4),
+            "zero": round(proxy.proxy_loss(0 * f, f_star / spread, valid).item(), 4),
+            "corr": [round(torch.corrcoef(p)[0, 1].item(), 3) for p in pairs],
+            "std_ratio": [round((p[0].std() / p[1].std()).item(), 3) for p in pairs]}
+
+
+@torch.no_grad()
 def offline(ckpt_path, episodes, draws=4, touch="observed"):
     """Teacher-forced action fit on held-out demos: does the model predict the expert's labels
     where it is given the expert's own observations? Every window of `episodes` noise-injected
@@ -1012,7 +1036,7 @@ def options(argv=None):
     p.add_argument("command", nargs="?", default="sweep",
                    choices=("sweep", "report", "reliance", "misalignment", "agreement",
                             "endings", "offline", "attention", "grip-by-noise", "by-hidden",
-                            "touch-ablation"))
+                            "touch-ablation", "proxy-floor"))
     p.add_argument("--tasks", help="comma-separated (default: every needs_touch task, then the "
                    "control task)")
     p.add_argument("--variants", default=",".join(VARIANT_ORDER),
@@ -1030,10 +1054,12 @@ def options(argv=None):
     p.add_argument("--results", default=RESULTS_DIR)
     p.add_argument("--report-to", default="RESULTS.md")
     p.add_argument("--small", action="store_true", help="a task, two variants, a few steps")
-    p.add_argument("--ckpt", help="reliance, endings, offline, attention: the checkpoint")
-    p.add_argument("--out", help="reliance, endings, offline, attention, by-hidden: the JSON to "
-                   "write")
-    p.add_argument("--episodes", type=int, default=30, help="offline, attention: held-out demos")
+    p.add_argument("--ckpt", help="reliance, endings, offline, attention, proxy-floor: the "
+                   "checkpoint")
+    p.add_argument("--out", help="reliance, endings, offline, attention, proxy-floor, "
+                   "by-hidden: the JSON to write")
+    p.add_argument("--episodes", type=int, default=30,
+                   help="offline, attention, proxy-floor: held-out demos")
     p.add_argument("--touch", choices=("observed", "rest", "future-truth", "future-held"),
                    default="observed", help="offline: the observed touch, or an intervention")
     p.add_argument("--ablations", default=",".join(TOUCH_ABLATIONS),
@@ -1077,9 +1103,10 @@ def main(argv=None):
         if opts.out:
             with open(opts.out, "w") as f:
                 json.dump(rows, f, indent=1)
-    elif opts.command in ("offline", "attention", "grip-by-noise"):
+    elif opts.command in ("offline", "attention", "grip-by-noise", "proxy-floor"):
         res = (offline(opts.ckpt, opts.episodes, touch=opts.touch) if opts.command == "offline"
                else attention_mass(opts.ckpt, opts.episodes) if opts.command == "attention"
+               else proxy_floor(opts.ckpt, opts.episodes) if opts.command == "proxy-floor"
                else grip_by_noise(opts.ckpt, opts.episodes))
         if opts.out:
             os.makedirs(os.path.dirname(opts.out) or ".", exist_ok=True)
