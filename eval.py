@@ -74,6 +74,7 @@ def main(argv=None):
     line = f"{args.task}: {k}/{n} ({100 * k / n:.0f}%, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%)"
     print(line)
     out = args.out or os.path.join(out_dir, f"eval-{suffix}.json")
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     with open(out, "w") as f:
         execute = (args.execute or model.cfg.execute) if model else None
         json.dump({"task": args.task, "policy": args.policy, "dim": args.dim, "summary": line,
