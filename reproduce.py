@@ -510,6 +510,7 @@ def proxy_floor(ckpt_path, episodes, every=3):
     floor: the SmoothL1 of a perfect latent prediction; zero: that of predicting Phi = 0;
     corr and std_ratio: decoded against true, per number [ux_L, uy_L, div_L, ux_R, uy_R, div_R]."""
     import proxy
+    from train import proxy_spread
 
     model, _, data = held_out_windows(ckpt_path, episodes)
     cfg, b = model.cfg, data.batch(list(range(0, len(data), every)))
@@ -517,7 +518,7 @@ def proxy_floor(ckpt_path, episodes, every=3):
     f_star = model.touch_targets(b["tactile"], b["tactile_prev"])["tactile_proxy"]
     f = proxy.predicted_proxy(model.vae, zt, zt[:, :, 1:], cfg.blocks, cfg.latents_per_block)
     valid = b["frame_valid"][:, 1:].unflatten(1, (cfg.blocks, -1))
-    spread = f_star[valid].std(0)
+    spread = proxy_spread(f_star[valid])
     pairs = [torch.stack([f[valid][:, k], f_star[valid][:, k]]) for k in range(6)]
     return {"ckpt": ckpt_path, "held_out_demos": episodes, "windows": len(zt),
             "floor": round(proxy.proxy_loss(f / spread, f_star / spread, valid).item(), 4),

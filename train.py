@@ -406,14 +406,19 @@ def clip_phi(x: torch.Tensor) -> torch.Tensor:
     return proxy.phi(unit[:, :-1], unit[:, 1:])
 
 
+def random_clip(video: np.ndarray, rng, frames: int, size: tuple) -> torch.Tensor:
+    """`frames` consecutive frames of a (T, H, W, 3) uint8 stream from a random start (the last
+    one repeated past its end) -> (frames, 3, *size) in [0, 1]."""
+    t = rng.integers(max(1, len(video) - frames + 1))
+    idx = np.minimum(t + np.arange(frames), len(video) - 1)
+    return to_unit(torch.from_numpy(np.moveaxis(video[idx], -1, -3)), size)
+
+
 def tactile_phi_spread(episodes: list, cfg: Config, rng, clips: int = 256) -> torch.Tensor:
     """Each of Phi's six numbers' spread over frame transitions of random demo clips."""
-    out = []
-    for _ in range(clips):
-        ep = episodes[rng.integers(len(episodes))]
-        t = rng.integers(max(1, len(ep["tactile"]) - cfg.frames + 1))
-        x = torch.from_numpy(np.moveaxis(ep["tactile"][t : t + cfg.frames], -1, -3))
-        out.append(clip_phi(vae_input(to_unit(x, cfg.tactile_size)[None])))
+    out = [clip_phi(vae_input(random_clip(episodes[rng.integers(len(episodes))]["tactile"], rng,
+                                          cfg.frames, cfg.tactile_size)[None]))
+           for _ in range(clips)]
     return proxy_spread(torch.cat(out, 1))
 
 
@@ -438,10 +443,8 @@ def pretrain_vae(model: TactileWAM, episodes: list, steps: int, path: str, seed:
             ep = episodes[rng.integers(len(episodes))]
             key = ("rgb", "tactile")[rng.integers(2)]
             touch.append(key == "tactile")
-            t = rng.integers(max(1, len(ep[key]) - clip + 1))
-            idx = np.minimum(t + np.arange(clip), len(ep[key]) - 1)
-            x = torch.from_numpy(np.moveaxis(ep[key][idx], -1, -3))
-            frames.append(to_unit(x, cfg.image_size if key == "rgb" else cfg.tactile_size))
+            size = cfg.image_size if key == "rgb" else cfg.tactile_size
+            frames.append(random_clip(ep[key], rng, clip, size))
         x = vae_input(torch.stack(frames).to(model.device))
         rec = vae.decode(vae.encode(x))
         loss = F.mse_loss(rec, x) + F.l1_loss(rec, x)  # reconstruction, on [-1, 1] frames
@@ -751,10 +754,10 @@ def main(argv=None):
 
     vae_path = args.vae
     if vae_path is None:
-        key = [tasks, envs.VERSION, args.episodes, args.seed, args.vae_steps, cfg.latent_channels,
-               cfg.spatial_factor, cfg.vae_width, list(size)]
-        key += [args.vae_phi] if args.vae_phi else []  # the caches made before it keep their names
-        tag = hashlib.sha1(json.dumps(key).encode()).hexdigest()[:10]
+        vae_key = [tasks, envs.VERSION, args.episodes, args.seed, args.vae_steps,
+                   cfg.latent_channels, cfg.spatial_factor, cfg.vae_width, list(size)]
+        vae_key += [args.vae_phi] if args.vae_phi else []  # older caches keep their names
+        tag = hashlib.sha1(json.dumps(vae_key).encode()).hexdigest()[:10]
         vae_path = os.path.join(DATA_DIR, f"vae-{args.preset}-{tag}.pt")
     if rank == 0:
         pretrain_vae(model, episodes, args.vae_steps, vae_path, args.seed, args.vae_phi)
