@@ -581,6 +581,7 @@ def _fixed_noise(model, seed=0, batch_size=2):
 
 def test_proxy_weight_is_applied_exactly_once():
     cfg = Config.preset("tiny", lambda_tactile=0.7, lambda_proxy=3.0)
+    torch.manual_seed(0)  # the model's init sets the proxy's size; unseeded, it fell below 1e-4
     model = _perturb(TactileWAM(cfg))
     loss, logs = model.loss(example_batch(cfg), noise=_fixed_noise(model))
     expected = logs["video"] + logs["action"] + 0.7 * logs["tactile"] + 3.0 * logs["proxy"]
