@@ -129,6 +129,14 @@ def bias_matrix(layout: TokenLayout, block_bias: torch.Tensor) -> torch.Tensor:
     return hit[None] * block_bias.gather(1, index)[:, :, None]  # (1, N, N) * (B, N, 1)
 
 
+def action_touch_keys(layout: TokenLayout) -> torch.Tensor:
+    """(N, N) 1.0 where an action query reads a tactile key (history or future), else 0.0: where
+    Config.touch_offset's learned offset adds to the logits."""
+    g = layout.group
+    touch = (g == TACTILE_HISTORY) | (g == FUTURE_TACTILE)
+    return ((g == ACTION)[:, None] & touch[None, :]).float()
+
+
 def additive_mask(allowed: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
     """Allowed-matrix (N, N) and optional bias (B, N, N) -> the float mask (B or 1, 1, N, N)
     that eq:appendix_attention_logit adds to q k / sqrt(d): M^causal + M^vc + B^tau."""
@@ -138,15 +146,16 @@ def additive_mask(allowed: torch.Tensor, bias: torch.Tensor | None = None) -> to
 
 def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor,
            backend: str = "sdpa") -> torch.Tensor:
-    """q, k, v: (B, H, N, d); mask: additive (B or 1, 1, Nq, Nk) -> (B, H, Nq, d). `sdpa` is
+    """q, k, v: (B, H, N, d); mask: additive (B or 1, 1 or H, Nq, Nk) -> (B, H, Nq, d). `sdpa` is
     the reference path; `flex` (CUDA) adds the same mask as a FlexAttention score_mod."""
     if backend == "sdpa":
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask.to(q.dtype))
     from torch.nn.attention.flex_attention import flex_attention
 
-    table = mask.expand(q.shape[0], 1, -1, -1)[:, 0].to(q.dtype)  # (B, Nq, Nk)
+    table = mask.expand(q.shape[0], mask.shape[1], -1, -1).to(q.dtype)  # (B, 1 or H, Nq, Nk)
+    per_head = table.shape[1] > 1
 
     def score_mod(score, b, h, q_idx, kv_idx):
-        return score + table[b, q_idx, kv_idx]
+        return score + table[b, h if per_head else 0, q_idx, kv_idx]
 
     return flex_attention(q, k, v, score_mod=score_mod)

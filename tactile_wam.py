@@ -73,6 +73,8 @@ class Config:
     lambda_tactile: float = 1.0  # lambda_tau of eq:total_loss; the paper gives no value
     lambda_proxy: float = 0.05  # eq:force_loss
     touch_dropout: float = 0.0  # not in the paper: P(a sample's touch history is hidden)
+    touch_offset: float = 0.0  # not in the paper: start of a learned per-head offset on the
+    # logits of action queries reading touch keys (0: none), to balance video and touch
     proxy_normalized: bool = False  # L_proxy on Phi / its spread on the demos (paper silent)
     # touch-aware bias (eq:force_score, eq:bias_map): the paper gives no values; these suit the
     # tiny preset's Phi (64 x 32 mosaics, anchors 4 frames apart), not derived for the full one
@@ -106,6 +108,9 @@ class Config:
         if not 0 <= self.touch_dropout < 1 or (self.touch_dropout and not self.parts.tactile):
             raise ValueError(f"touch_dropout must be in [0, 1), and 0 without touch, got "
                              f"{self.touch_dropout=} for {self.variant=}")
+        if self.touch_offset > 0 or (self.touch_offset and not self.parts.tactile):
+            raise ValueError(f"touch_offset must be <= 0, and 0 without touch, got "
+                             f"{self.touch_offset=} for {self.variant=}")
         if self.parts.gate and min(self.bias_alpha, self.bias_max) <= 0:  # the gate reads b_c > 0
             raise ValueError(f"the gate needs bias_alpha, bias_max > 0, got {self.bias_alpha=}")
         if self.attention not in ("sdpa", "flex"):
@@ -514,6 +519,8 @@ class TactileWAM(nn.Module):
             self.tactile_head = nn.Linear(d, 4 * z)
         if parts.gate or cfg.touch_dropout:  # what hidden touch history is shown as
             self.no_contact = nn.Parameter(torch.zeros(d))
+        if cfg.touch_offset:
+            self.touch_offset = nn.Parameter(torch.full((cfg.heads,), cfg.touch_offset))
         if parts.proxy_loss:  # Phi's spread on the demos, fitted by train.py if proxy_normalized
             self.register_buffer("proxy_scale", torch.ones(6))
         self.action_embedding = nn.Linear(cfg.action_dim, d)
@@ -670,10 +677,13 @@ class TactileWAM(nn.Module):
         return shown if keep is None else shown & keep.to(bias.device)[:, None]
 
     def attention_mask(self, layout, mask, bias=None):
-        """The additive mask plus, in variants with it, eq:biased_attention's bias from b_c."""
-        if bias is None or not self.cfg.parts.touch_bias:
-            return mask
-        return mask + attn.bias_matrix(layout, bias)[:, None]
+        """The additive mask plus, in variants with it, eq:biased_attention's bias from b_c, and
+        with touch_offset its learned offset: (B or 1, 1 or heads, N, N)."""
+        if bias is not None and self.cfg.parts.touch_bias:
+            mask = mask + attn.bias_matrix(layout, bias)[:, None]
+        if self.cfg.touch_offset:
+            mask = mask + self.touch_offset[:, None, None] * attn.action_touch_keys(layout)
+        return mask
 
     def forward(self, batch: dict, generator=None, noise: dict | None = None) -> tuple:
         """forward(batch) -> (loss, logs), so DDP and FSDP wrappers see the training call."""
