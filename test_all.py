@@ -226,6 +226,9 @@ def test_flex_attention_matches_sdpa():
     except Exception as err:  # FlexAttention needs a compiler toolchain on some CPUs
         pytest.skip(f"FlexAttention unavailable here: {err}")
     torch.testing.assert_close(flex, attn.attend(q, k, v, mask, "sdpa"), atol=1e-5, rtol=1e-5)
+    per_head = mask + torch.tensor([-1.0, -3.0])[:, None, None] * attn.action_touch_keys(lay)
+    torch.testing.assert_close(attn.attend(q, k, v, per_head, "flex"),
+                               attn.attend(q, k, v, per_head, "sdpa"), atol=1e-5, rtol=1e-5)
 
 def test_patch_order_is_wans():
     lat = torch.randn(2, 5, 3, 4, 6)
@@ -542,9 +545,10 @@ def test_earlier_blocks_do_not_see_the_last_block():
         assert not torch.equal(a[key][-1], b[key][-1])
 
 
-def test_cached_sampling_equals_recomputing_the_past():
+@pytest.mark.parametrize("options", [{}, {"touch_offset": -2.0}])
+def test_cached_sampling_equals_recomputing_the_past(options):
     torch.manual_seed(3)
-    cfg = Config.preset("tiny")
+    cfg = Config.preset("tiny", **options)
     model = TactileWAM(cfg)
     _train_a_little(model)
     model.eval()
@@ -1044,6 +1048,36 @@ def test_touch_bias_reaches_the_attention_logits(monkeypatch):
     masks.clear()
     plain.loss(batch, noise=_fixed_noise(model))
     assert set(masks[0].unique().tolist()) == {0.0, float("-inf")}
+
+
+def test_touch_offset_moves_only_action_to_touch_logits_by_its_head_and_learns(monkeypatch):
+    cfg = Config.preset("tiny", touch_offset=-2.0)
+    model = _perturb(TactileWAM(cfg))
+    with torch.no_grad():
+        model.touch_offset.copy_(torch.tensor([-1.0, -2.0, -3.0, -4.0]))
+    plain = TactileWAM(Config.preset("tiny"))
+    plain.load_state_dict(model.state_dict(), strict=False)
+    batch, masks, real = example_batch(cfg), [], attn.attend
+    monkeypatch.setattr(attn, "attend", lambda q, k, v, mask, backend="sdpa": (
+        masks.append(mask), real(q, k, v, mask, backend))[1])
+    loss = model.loss(batch, noise=_fixed_noise(model))[0]
+    plain.loss(batch, noise=_fixed_noise(model))
+    lay, allowed = model.layout, model.allowed
+    with_offset, without = masks[0], masks[cfg.depth]  # (B, H, N, N), (B, 1, N, N)
+    assert with_offset.shape[1] == cfg.heads and without.shape[1] == 1
+    touch_k = (lay.group == attn.TACTILE_HISTORY) | (lay.group == attn.FUTURE_TACTILE)
+    hit = (lay.group == attn.ACTION)[:, None] & touch_k[None, :] & allowed
+    assert hit.sum() > 0 and (hit.any(1) == (lay.group == attn.ACTION)).all()
+    diff = (with_offset - without).nan_to_num(0.0)  # -inf - -inf where masked
+    for h in range(cfg.heads):
+        assert torch.equal(diff[:, h][:, hit], torch.full_like(diff[:, h][:, hit], -1.0 - h))
+        assert (diff[:, h][:, ~hit] == 0).all()
+    assert torch.equal(with_offset.isinf(), without.isinf().expand_as(with_offset))
+    loss.backward()
+    assert model.touch_offset.grad.abs().min() > 0  # learned, each head
+    for bad in (dict(touch_offset=1.0), dict(touch_offset=-1.0, variant="rgb")):
+        with pytest.raises(ValueError, match="touch_offset"):
+            Config.preset("tiny", **bad)
 
 
 def test_tiny_model_overfits_one_batch():
