@@ -5,6 +5,7 @@
     python reproduce.py report              # RESULTS.md and figures from what has finished
     python reproduce.py --small             # a task, two variants, a few steps (the test)
     python reproduce.py --steps 12000       # the same plan at another schedule, kept apart
+    python reproduce.py --recipe vphi       # ... with the Phi-trained VAE and normalised proxy
 
 Each run trains one (task, variant, training seed) with the default tiny recipe, then
 evaluates it on 100 evaluation seeds and 50 validation seeds and measures its touch reliance.
@@ -37,6 +38,8 @@ PAIRS = (("full", "rgb"), ("videoclean", "naive"), ("naive", "rgb"), ("full", "v
          ("force_only", "bias_only"))  # the paired differences the report gives
 TIERS = (("rgb", "full", "naive", "videoclean"), ("force_only", "bias_only"),
          ("no_videoclean",))  # the headline pair and the ladder, then the components
+# Recipes under test: extra train.py arguments, their runs and records kept apart by name.
+RECIPES = {"vphi": ("--vae-steps", "3000", "--vae-phi", "1", "--set", "proxy_normalized=True")}
 KIND_FIRST = ("peg", "sort", "lift", "search")  # insertion, property, force, search; then the rest
 
 
@@ -67,8 +70,8 @@ def record_path(task, variant, seed, root=RESULTS_DIR):
 
 
 def run_name(task, variant, seed, suffix=""):
-    """The run's folder under runs/ (suffix '-small' for the CI mode, '-steps<n>' for a
-    schedule under test)."""
+    """The run's folder under runs/ (suffix '-small' for the CI mode, '-<recipe>' and
+    '-steps<n>' for a recipe or schedule under test)."""
     return f"rep-{task}-{variant}-s{seed}{suffix}"
 
 
@@ -1068,15 +1071,27 @@ def options(argv=None):
                    help="touch-ablation: which of " + ", ".join(TOUCH_ABLATIONS) + " to run")
     p.add_argument("--steps", type=int, help="train this many steps, not the preset's 6000: a "
                    "recipe under test, with its own runs/rep-*-steps<n> and results/steps-<n>/")
+    p.add_argument("--recipe", choices=sorted(RECIPES), help="train with a recipe of RECIPES "
+                   "(vphi: the Phi-trained VAE stand-in and the normalised proxy), with its "
+                   "own runs/rep-*-<recipe> and results/<recipe>/")
     opts = p.parse_args(argv)
-    if opts.small and opts.steps:  # --small brings its own 3 steps and folders
-        p.error("--small and --steps exclude each other: --small trains 3 steps into "
+    if opts.small and (opts.steps or opts.recipe):  # --small brings its own 3 steps and folders
+        p.error("--small excludes --steps and --recipe: --small trains 3 steps into "
                 "runs/rep-*-small")
     opts.train_args, opts.demo_episodes, opts.suffix = [], 200, ""
-    if opts.steps:  # kept apart, so the preset's records never mix with another schedule's
-        opts.train_args, opts.suffix = ["--steps", str(opts.steps)], f"-steps{opts.steps}"
+    names, folders = [], []  # kept apart: the preset's records never mix with another recipe's
+    if opts.recipe:
+        opts.train_args += RECIPES[opts.recipe]
+        names += [opts.recipe]
+        folders += [opts.recipe]
+    if opts.steps:
+        opts.train_args += ["--steps", str(opts.steps)]
+        names += [f"steps{opts.steps}"]
+        folders += [f"steps-{opts.steps}"]
+    if names:
+        opts.suffix = "-" + "-".join(names)
         if opts.results == RESULTS_DIR:
-            opts.results = os.path.join(RESULTS_DIR, f"steps-{opts.steps}")
+            opts.results = os.path.join(RESULTS_DIR, "-".join(folders))
         if opts.report_to == "RESULTS.md":
             opts.report_to = os.path.join(opts.results, "RESULTS.md")
     if opts.small:

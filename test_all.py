@@ -2308,8 +2308,18 @@ def test_reproduce_keeps_another_schedule_apart():
     assert longer.report_to == os.path.join("results", "steps-12000", "RESULTS.md")
     assert reproduce.run_name("peg", "full", 42, longer.suffix) == "rep-peg-full-s42-steps12000"
     assert reproduce.options(["--steps", "12000", "--results", "r"]).results == "r"
-    with pytest.raises(SystemExit):
-        reproduce.options(["--small", "--steps", "12000"])
+    vphi = reproduce.options(["--recipe", "vphi"])
+    assert vphi.train_args == list(reproduce.RECIPES["vphi"]) and vphi.suffix == "-vphi"
+    assert vphi.results == os.path.join("results", "vphi")
+    both = reproduce.options(["--recipe", "vphi", "--steps", "12000"])
+    assert both.train_args[-2:] == ["--steps", "12000"] and both.suffix == "-vphi-steps12000"
+    assert both.report_to == os.path.join("results", "vphi-steps-12000", "RESULTS.md")
+    assert reproduce.RECIPES["vphi"] == ("--vae-steps", "3000", "--vae-phi", "1", "--set",
+                                         "proxy_normalized=True")  # what the README names
+    for bad in (["--small", "--steps", "12000"], ["--small", "--recipe", "vphi"],
+                ["--recipe", "nope"]):
+        with pytest.raises(SystemExit):
+            reproduce.options(bad)
 
 
 def test_reproduce_plan_puts_whole_ladders_first():
