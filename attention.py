@@ -97,14 +97,18 @@ def token_layout(blocks: int, latents_per_block: int, video_tokens: int, tactile
     return TokenLayout(*(torch.cat(c) for c in zip(*cols)))
 
 
+def is_touch(group: torch.Tensor) -> torch.Tensor:
+    """Which of these group ids are tactile tokens, clean history or noisy future."""
+    return (group == TACTILE_HISTORY) | (group == FUTURE_TACTILE)
+
+
 def build_mask(layout: TokenLayout, videoclean: bool) -> torch.Tensor:
     """M^causal, and with `videoclean` eq:videoclean (eq:appendix_videoclean): the allowed-matrix
     (N_query, N_key), True where query q may read key k (the table in the module docstring)."""
     g, b, c = layout.group, layout.block, layout.clean
     gq, gk, bq, bk, cq, ck = g[:, None], g[None, :], b[:, None], b[None, :], c[:, None], c[None, :]
     video_q, video_k = gq == VIDEO, gk == VIDEO
-    touch_q = (gq == TACTILE_HISTORY) | (gq == FUTURE_TACTILE)
-    touch_k = (gk == TACTILE_HISTORY) | (gk == FUTURE_TACTILE)
+    touch_q, touch_k = is_touch(gq), is_touch(gk)
 
     clean_upto = ck & (bk <= bq)  # clean keys of blocks <= i
     past = ck & (bk < bq)  # clean keys of blocks < i
@@ -133,8 +137,7 @@ def action_touch_keys(layout: TokenLayout) -> torch.Tensor:
     """(N, N) 1.0 where an action query reads a tactile key (history or future), else 0.0: where
     Config.touch_offset's learned offset adds to the logits."""
     g = layout.group
-    touch = (g == TACTILE_HISTORY) | (g == FUTURE_TACTILE)
-    return ((g == ACTION)[:, None] & touch[None, :]).float()
+    return ((g == ACTION)[:, None] & is_touch(g)[None, :]).float()
 
 
 def additive_mask(allowed: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
