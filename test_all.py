@@ -1024,14 +1024,18 @@ def test_sample_velocity_equals_the_training_forward():
                                train["tactile"][:, :, :lpb], atol=1e-5, rtol=1e-5)
 
 
+def _record_masks(monkeypatch) -> list:
+    """The additive mask of every attention call from now on, in call order."""
+    masks, real = [], attn.attend
+    monkeypatch.setattr(attn, "attend", lambda q, k, v, mask, backend="sdpa": (
+        masks.append(mask), real(q, k, v, mask, backend))[1])
+    return masks
+
+
 def test_touch_bias_reaches_the_attention_logits(monkeypatch):
     cfg = Config.preset("tiny")
     model = _perturb(TactileWAM(cfg))
-    batch = example_batch(cfg)
-    masks = []
-    real = attn.attend
-    monkeypatch.setattr(attn, "attend", lambda q, k, v, mask, backend="sdpa": (
-        masks.append(mask), real(q, k, v, mask, backend))[1])
+    batch, masks = example_batch(cfg), _record_masks(monkeypatch)
     model.loss(batch, noise=_fixed_noise(model))
     assert len(masks) == cfg.depth
     b = model.block_bias(model.encode(batch["tactile"], cfg.tactile_size)[1],
@@ -1057,9 +1061,7 @@ def test_touch_offset_moves_only_action_to_touch_logits_by_its_head_and_learns(m
         model.touch_offset.copy_(torch.tensor([-1.0, -2.0, -3.0, -4.0]))
     plain = TactileWAM(Config.preset("tiny"))
     plain.load_state_dict(model.state_dict(), strict=False)
-    batch, masks, real = example_batch(cfg), [], attn.attend
-    monkeypatch.setattr(attn, "attend", lambda q, k, v, mask, backend="sdpa": (
-        masks.append(mask), real(q, k, v, mask, backend))[1])
+    batch, masks = example_batch(cfg), _record_masks(monkeypatch)
     loss = model.loss(batch, noise=_fixed_noise(model))[0]
     plain.loss(batch, noise=_fixed_noise(model))
     lay, allowed = model.layout, model.allowed
