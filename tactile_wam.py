@@ -73,6 +73,8 @@ class Config:
     lambda_tactile: float = 1.0  # lambda_tau of eq:total_loss; the paper gives no value
     lambda_proxy: float = 0.05  # eq:force_loss
     touch_dropout: float = 0.0  # not in the paper: P(a sample's touch history is hidden)
+    touch_warmup: float = 0.0  # not in the paper: the first fraction of training, over which
+    # that P falls linearly from 1 to touch_dropout (the camera learns first)
     touch_offset: float = 0.0  # not in the paper: start of a learned per-head offset on the
     # logits of action queries reading touch keys (0: none), to balance video and touch
     proxy_normalized: bool = False  # L_proxy on Phi / its spread on the demos (paper silent)
@@ -108,6 +110,9 @@ class Config:
         if not 0 <= self.touch_dropout < 1 or (self.touch_dropout and not self.parts.tactile):
             raise ValueError(f"touch_dropout must be in [0, 1), and 0 without touch, got "
                              f"{self.touch_dropout=} for {self.variant=}")
+        if not 0 <= self.touch_warmup <= 1 or (self.touch_warmup and not self.parts.tactile):
+            raise ValueError(f"touch_warmup must be in [0, 1], and 0 without touch, got "
+                             f"{self.touch_warmup=} for {self.variant=}")
         if self.touch_offset > 0 or (self.touch_offset and not self.parts.tactile):
             raise ValueError(f"touch_offset must be <= 0, and 0 without touch, got "
                              f"{self.touch_offset=} for {self.variant=}")
@@ -125,6 +130,12 @@ class Config:
     @property
     def parts(self) -> Variant:
         return VARIANTS[self.variant]
+
+    def touch_hidden_at(self, progress: float) -> float:
+        """P(a sample's touch history is hidden), `progress` of the way through training."""
+        if progress >= self.touch_warmup:
+            return self.touch_dropout
+        return 1 - (1 - self.touch_dropout) * progress / self.touch_warmup
 
     @property
     def frames_per_block(self) -> int:
@@ -517,7 +528,7 @@ class TactileWAM(nn.Module):
             self.tactile_embedding = nn.Linear(4 * z, d)
             self.tactile_modality = nn.Parameter(torch.zeros(d))
             self.tactile_head = nn.Linear(d, 4 * z)
-        if parts.gate or cfg.touch_dropout:  # what hidden touch history is shown as
+        if parts.gate or cfg.touch_dropout or cfg.touch_warmup:  # shown for hidden touch history
             self.no_contact = nn.Parameter(torch.zeros(d))
         if cfg.touch_offset:
             self.touch_offset = nn.Parameter(torch.full((cfg.heads,), cfg.touch_offset))
@@ -689,10 +700,12 @@ class TactileWAM(nn.Module):
         """forward(batch) -> (loss, logs), so DDP and FSDP wrappers see the training call."""
         return self.loss(batch, generator, noise)
 
-    def draw_noise(self, batch_size: int, generator=None, sampling: bool = False) -> dict:
+    def draw_noise(self, batch_size: int, generator=None, sampling: bool = False,
+                   progress: float = 1.0) -> dict:
         """eq:appendix_flow_training's draws (CPU): a level per block, noise of video, action and
         touch; `sampling`: one sampled block's initial noise alone. generator: one, or
-        train.noise_streams(); apart from loss(), so data-parallel ranks slice the global draws."""
+        train.noise_streams(); apart from loss(), so data-parallel ranks slice the global draws.
+        progress: the fraction of training done, for touch dropout's schedule."""
         cfg, c = self.cfg, 1 if sampling else self.cfg.blocks
         streams = generator if isinstance(generator, dict) else defaultdict(lambda: generator)
         lat = (batch_size, cfg.latent_channels, c * cfg.latents_per_block)
@@ -703,9 +716,9 @@ class TactileWAM(nn.Module):
                   "tactile": (*lat, *cfg.latent_hw(cfg.tactile_size))}
         for key in shapes if cfg.parts.tactile else ("video", "action"):
             noise[key] = torch.randn(shapes[key], generator=streams[key])
-        if cfg.touch_dropout and not sampling:  # its own stream: the other draws stay put
-            noise["touch_keep"] = torch.rand(batch_size, generator=streams["touch"]) >= \
-                cfg.touch_dropout
+        if (cfg.touch_dropout or cfg.touch_warmup) and not sampling:  # its own stream, so the
+            noise["touch_keep"] = torch.rand(  # other draws stay put; the same draws at any P
+                batch_size, generator=streams["touch"]) >= cfg.touch_hidden_at(progress)
         return noise
 
     def loss(self, batch: dict, generator=None, noise: dict | None = None) -> tuple:

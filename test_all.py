@@ -908,9 +908,26 @@ def test_touch_dropout_draws_from_its_own_stream_and_trains_only():
     assert model.loss(batch, noise=noise)[1] != model.loss(
         batch, noise={k: v for k, v in noise.items() if k != "touch_keep"})[1]
     for bad in (dict(touch_dropout=1.0), dict(touch_dropout=0.1, variant="rgb"),
-                dict(variant="gated", bias_alpha=0.0)):
-        with pytest.raises(ValueError, match="touch_dropout|gate"):
+                dict(variant="gated", bias_alpha=0.0), dict(touch_warmup=1.5),
+                dict(touch_warmup=0.5, variant="rgb")):
+        with pytest.raises(ValueError, match="touch_dropout|touch_warmup|gate"):
             Config.preset("tiny", **bad)
+
+
+def test_touch_warmup_hides_all_touch_first_then_falls_linearly_to_touch_dropout():
+    from train import draw_step, noise_streams
+
+    cfg = Config.preset("tiny", touch_dropout=0.1, touch_warmup=0.5)
+    assert [cfg.touch_hidden_at(p) for p in (0, 0.25, 0.5, 0.9)] == pytest.approx(
+        [1, 0.55, 0.1, 0.1])
+    model, keeps = TactileWAM(cfg), []
+    for progress in (0, 0.25, 0.5, 1):  # the same draws, read against each step's P
+        keep = draw_step(noise_streams(0), model, 100, 4096, progress)[1]["touch_keep"]
+        keeps.append(keep)
+    assert not keeps[0].any() and torch.equal(keeps[2], keeps[3])
+    assert 0.42 < keeps[1].float().mean() < 0.48 and 0.88 < keeps[2].float().mean() < 0.92
+    assert not (keeps[1] & ~keeps[2]).any()  # a sample shown earlier stays shown
+    assert hasattr(TactileWAM(Config.preset("tiny", touch_warmup=0.5)), "no_contact")
 
 
 @pytest.mark.parametrize("use_cache", [True, False])

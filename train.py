@@ -464,10 +464,12 @@ def pretrain_vae(model: TactileWAM, episodes: list, steps: int, path: str, seed:
 # ----------------------------------------------------------------------------- optimisation
 
 
-def draw_step(streams: dict, model: TactileWAM, n_windows: int, batch_size: int) -> tuple:
-    """One step's window indices and noise from separate streams (see noise_streams)."""
+def draw_step(streams: dict, model: TactileWAM, n_windows: int, batch_size: int,
+              progress: float = 1.0) -> tuple:
+    """One step's window indices and noise from separate streams (see noise_streams), a fraction
+    `progress` of the way through training."""
     indices = torch.randint(n_windows, (batch_size,), generator=streams["index"]).tolist()
-    return indices, model.draw_noise(batch_size, streams)
+    return indices, model.draw_noise(batch_size, streams, progress=progress)
 
 
 def param_groups(model: torch.nn.Module, weight_decay: float) -> list:
@@ -851,7 +853,7 @@ def main(argv=None):
     t_last, logged = time.time(), step
     stop_at = min(args.steps, step + args.stop_after) if args.stop_after else args.steps
     while step < stop_at:
-        indices, noise = draw_step(streams, model, len(data), args.batch_size)
+        indices, noise = draw_step(streams, model, len(data), args.batch_size, step / args.steps)
         mine = slice(rank * local, (rank + 1) * local)  # every rank draws all, keeps its slice
         batch = data.batch(indices[mine])
         with autocast:
