@@ -716,9 +716,10 @@ class TactileWAM(nn.Module):
                   "tactile": (*lat, *cfg.latent_hw(cfg.tactile_size))}
         for key in shapes if cfg.parts.tactile else ("video", "action"):
             noise[key] = torch.randn(shapes[key], generator=streams[key])
-        if (cfg.touch_dropout or cfg.touch_warmup) and not sampling:  # its own stream, so the
-            noise["touch_keep"] = torch.rand(  # other draws stay put; the same draws at any P
-                batch_size, generator=streams["touch"]) >= cfg.touch_hidden_at(progress)
+        if (cfg.touch_dropout or cfg.touch_warmup) and not sampling:
+            # Its own stream keeps the other draws put; its draws are the same at any P.
+            u = torch.rand(batch_size, generator=streams["touch"])
+            noise["touch_keep"] = u >= cfg.touch_hidden_at(progress)
         return noise
 
     def loss(self, batch: dict, generator=None, noise: dict | None = None) -> tuple:
