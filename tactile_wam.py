@@ -131,6 +131,11 @@ class Config:
     def parts(self) -> Variant:
         return VARIANTS[self.variant]
 
+    @property
+    def drops_touch(self) -> bool:
+        """Whether training hides touch history at random (touch_dropout, touch_warmup)."""
+        return bool(self.touch_dropout or self.touch_warmup)
+
     def touch_hidden_at(self, progress: float) -> float:
         """P(a sample's touch history is hidden), `progress` of the way through training."""
         if progress >= self.touch_warmup:
@@ -528,7 +533,7 @@ class TactileWAM(nn.Module):
             self.tactile_embedding = nn.Linear(4 * z, d)
             self.tactile_modality = nn.Parameter(torch.zeros(d))
             self.tactile_head = nn.Linear(d, 4 * z)
-        if parts.gate or cfg.touch_dropout or cfg.touch_warmup:  # shown for hidden touch history
+        if parts.gate or cfg.drops_touch:  # what hidden touch history is shown as
             self.no_contact = nn.Parameter(torch.zeros(d))
         if cfg.touch_offset:
             self.touch_offset = nn.Parameter(torch.full((cfg.heads,), cfg.touch_offset))
@@ -716,7 +721,7 @@ class TactileWAM(nn.Module):
                   "tactile": (*lat, *cfg.latent_hw(cfg.tactile_size))}
         for key in shapes if cfg.parts.tactile else ("video", "action"):
             noise[key] = torch.randn(shapes[key], generator=streams[key])
-        if (cfg.touch_dropout or cfg.touch_warmup) and not sampling:
+        if cfg.drops_touch and not sampling:
             # Its own stream keeps the other draws put; its draws are the same at any P.
             u = torch.rand(batch_size, generator=streams["touch"])
             noise["touch_keep"] = u >= cfg.touch_hidden_at(progress)
