@@ -30,14 +30,14 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS_DIR = "results"
 SEEDS = (42, 43, 44)  # training seeds; 42 is train.py's default
-VARIANT_ORDER = ("rgb", "naive", "videoclean", "full", "gated", "force_only", "bias_only",
-                 "no_videoclean")  # the paper's ladder, the remedy, then the components
+VARIANT_ORDER = ("rgb", "naive", "videoclean", "full", "camera_first", "gated", "force_only",
+                 "bias_only", "no_videoclean")  # the paper's ladder, the remedies, the components
 EVAL_TRIALS, VAL_TRIALS = 100, 50
 RELIANCE_PAIRS = 12
-PAIRS = (("full", "rgb"), ("videoclean", "naive"), ("naive", "rgb"), ("full", "videoclean"),
-         ("force_only", "bias_only"))  # the paired differences the report gives
-TIERS = (("rgb", "full", "naive", "videoclean"), ("force_only", "bias_only"),
-         ("no_videoclean",))  # the headline pair and the ladder, then the components
+PAIRS = (("full", "rgb"), ("camera_first", "rgb"), ("videoclean", "naive"), ("naive", "rgb"),
+         ("full", "videoclean"), ("force_only", "bias_only"))  # the report's paired differences
+TIERS = (("rgb", "full", "camera_first", "naive", "videoclean"), ("force_only", "bias_only"),
+         ("no_videoclean",))  # the headline pairs and the ladder, then the components
 # Recipes under test: extra train.py arguments, their runs and records kept apart by name.
 RECIPES = {"vphi": ("--vae-steps", "3000", "--vae-phi", "1", "--set", "proxy_normalized=True")}
 KIND_FIRST = ("peg", "sort", "lift", "search")  # insertion, property, force, search; then the rest
@@ -182,7 +182,7 @@ def agreement_models(res) -> set:
 
 def diagnostics(tasks, opts):
     """Table 3's agreement for every (task, seed) with rgb and at least one more ladder run
-    (rgb, naive, videoclean, full) finished, over all of them; rewritten when a later call has
+    (TIERS[0]) finished, over all of them; rewritten when a later call has
     finished more of the ladder. Then the misalignment once (skipped when its JSON exists)."""
     for task in tasks:
         for seed in opts.seeds:

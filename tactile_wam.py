@@ -28,6 +28,7 @@ class Variant:
     proxy_loss: bool  # eq:force_loss: SmoothL1 on Phi of decoded predicted touch
     touch_bias: bool  # eq:biased_attention: contact-change bias on action -> touch logits
     gate: bool = False  # not in the paper: touch history shown only where ||F_obs|| > theta
+    sets: tuple = ()  # not in the paper: (Config field, value) pairs, beneath any override
 
 
 VARIANTS = {
@@ -39,6 +40,10 @@ VARIANTS = {
     "force_only": Variant(True, True, True, False),
     "bias_only": Variant(True, True, False, True),
     "gated": Variant(True, True, True, True, gate=True),  # `full` plus the contact gate
+    # `full` with the camera first: touch hidden from every sample at step 0, then from fewer
+    # until 10 % at the end, and a lighter touch loss, so touch never costs the camera's part
+    "camera_first": Variant(True, True, True, True, sets=(
+        ("touch_dropout", 0.1), ("touch_warmup", 1.0), ("lambda_tactile", 0.1))),
 }
 
 
@@ -123,9 +128,11 @@ class Config:
 
     @classmethod
     def preset(cls, name: str, variant: str = "full", **overrides) -> "Config":
+        """The preset's sizes, then the variant's settings, then the overrides (`--set`)."""
         if name not in PRESETS:
             raise ValueError(f"unknown preset {name=}; valid: {sorted(PRESETS)}")
-        return cls(**{**PRESETS[name], "variant": variant, **overrides})
+        sets = dict(VARIANTS[variant].sets) if variant in VARIANTS else {}
+        return cls(**{**PRESETS[name], **sets, "variant": variant, **overrides})
 
     @property
     def parts(self) -> Variant:

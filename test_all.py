@@ -403,11 +403,19 @@ def test_config_errors_name_the_field():
         Config.preset("tiny", state_in_actions=True)
 
 
-def test_variants_are_the_papers_and_the_gated_remedy():
+def test_variants_are_the_papers_and_the_remedies():
     assert set(VARIANTS) == {"rgb", "naive", "videoclean", "full", "no_videoclean", "force_only",
-                             "bias_only", "gated"}
+                             "bias_only", "gated", "camera_first"}
     assert VARIANTS["gated"] == dataclasses.replace(VARIANTS["full"], gate=True)
     assert not any(v.gate for name, v in VARIANTS.items() if name != "gated")
+    # camera_first is `full` with three Config values, which an override (--set) still beats
+    assert dataclasses.replace(VARIANTS["camera_first"], sets=()) == VARIANTS["full"]
+    assert not any(v.sets for name, v in VARIANTS.items() if name != "camera_first")
+    first, full = Config.preset("tiny", "camera_first"), Config.preset("tiny", "full")
+    assert (first.touch_dropout, first.touch_warmup, first.lambda_tactile) == (0.1, 1.0, 0.1)
+    assert dataclasses.replace(first, variant="full", touch_dropout=0.0, touch_warmup=0.0,
+                               lambda_tactile=1.0) == full
+    assert Config.preset("tiny", "camera_first", lambda_tactile=0.5).lambda_tactile == 0.5
     rgb = TactileWAM(Config.preset("tiny", variant="rgb"))
     assert not hasattr(rgb, "tactile_embedding")
     assert not ((rgb.layout.group == attn.TACTILE_HISTORY)
@@ -2345,11 +2353,11 @@ def test_reproduce_plan_puts_whole_ladders_first():
     import reproduce
 
     runs = reproduce.plan(["pick", "lift", "peg"], reproduce.VARIANT_ORDER, [42, 43])
-    assert len(runs) == 3 * 7 * 2 and len(set(runs)) == len(runs)
-    assert runs[:8] == [("peg", v, 42) for v in ("rgb", "full", "naive", "videoclean")] + [
-        ("lift", v, 42) for v in ("rgb", "full", "naive", "videoclean")]
-    assert runs[12][1] == "force_only" and runs[20] == ("pick", "no_videoclean", 42)
-    assert {s for _, _, s in runs[:21]} == {42}  # a training seed at a time
+    assert len(runs) == 3 * 8 * 2 and len(set(runs)) == len(runs)
+    ladder = ("rgb", "full", "camera_first", "naive", "videoclean")
+    assert runs[:10] == [("peg", v, 42) for v in ladder] + [("lift", v, 42) for v in ladder]
+    assert runs[15][1] == "force_only" and runs[23] == ("pick", "no_videoclean", 42)
+    assert {s for _, _, s in runs[:24]} == {42}  # a training seed at a time
 
 
 @pytest.mark.parametrize("name", sorted(tasks.TASKS))
