@@ -182,8 +182,8 @@ def agreement_models(res) -> set:
 
 def diagnostics(tasks, opts):
     """Table 3's agreement for every (task, seed) with rgb and at least one more ladder run
-    (TIERS[0]) finished, over all of them; rewritten when a later call has
-    finished more of the ladder. Then the misalignment once (skipped when its JSON exists)."""
+    (TIERS[0]) finished, over all of them; rewritten when a later call has finished more of
+    the ladder. Then the misalignment once (skipped when its JSON exists)."""
     for task in tasks:
         for seed in opts.seeds:
             out = os.path.join(opts.results, f"agreement-{task}-s{seed}.json")

@@ -41,7 +41,7 @@ VARIANTS = {
     "bias_only": Variant(True, True, False, True),
     "gated": Variant(True, True, True, True, gate=True),  # `full` plus the contact gate
     # `full` with the camera first: touch hidden from every sample at step 0, then from fewer
-    # until 10 % at the end, and a lighter touch loss, so touch never costs the camera's part
+    # until 10 % at the end, and a lighter touch loss, so the camera's part is learned too
     "camera_first": Variant(True, True, True, True, sets=(
         ("touch_dropout", 0.1), ("touch_warmup", 1.0), ("lambda_tactile", 0.1))),
 }
