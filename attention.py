@@ -140,6 +140,13 @@ def action_touch_keys(layout: TokenLayout) -> torch.Tensor:
     return ((g == ACTION)[:, None] & is_touch(g)[None, :]).float()
 
 
+def action_future_touch(layout: TokenLayout) -> torch.Tensor:
+    """(N, N) True where an action query meets a noisy future-touch key: what
+    Config.future_touch_dropout hides from some training samples."""
+    g = layout.group
+    return (g == ACTION)[:, None] & (g == FUTURE_TACTILE)[None, :]
+
+
 def additive_mask(allowed: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
     """Allowed-matrix (N, N) and optional bias (B, N, N) -> the float mask (B or 1, 1, N, N)
     that eq:appendix_attention_logit adds to q k / sqrt(d): M^causal + M^vc + B^tau."""

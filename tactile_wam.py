@@ -80,6 +80,8 @@ class Config:
     touch_dropout: float = 0.0  # not in the paper: P(a sample's touch history is hidden)
     touch_warmup: float = 0.0  # not in the paper: the first fraction of training, over which
     # that P falls linearly from 1 to touch_dropout (the camera learns first)
+    future_touch_dropout: float = 0.0  # not in the paper: P(a sample's action queries may not
+    # read its noisy future touch in training), so the camera also carries the grip decisions
     touch_offset: float = 0.0  # not in the paper: start of a learned per-head offset on the
     # logits of action queries reading touch keys (0: none), to balance video and touch
     proxy_normalized: bool = False  # L_proxy on Phi / its spread on the demos (paper silent)
@@ -118,6 +120,10 @@ class Config:
         if not 0 <= self.touch_warmup <= 1 or (self.touch_warmup and not self.parts.tactile):
             raise ValueError(f"touch_warmup must be in [0, 1], and 0 without touch, got "
                              f"{self.touch_warmup=} for {self.variant=}")
+        if not 0 <= self.future_touch_dropout < 1 or (self.future_touch_dropout
+                                                       and not self.parts.tactile):
+            raise ValueError(f"future_touch_dropout must be in [0, 1), and 0 without touch, got "
+                             f"{self.future_touch_dropout=} for {self.variant=}")
         if self.touch_offset > 0 or (self.touch_offset and not self.parts.tactile):
             raise ValueError(f"touch_offset must be <= 0, and 0 without touch, got "
                              f"{self.touch_offset=} for {self.variant=}")
@@ -699,13 +705,17 @@ class TactileWAM(nn.Module):
             shown = torch.ones_like(shown)
         return shown if keep is None else shown & keep.to(bias.device)[:, None]
 
-    def attention_mask(self, layout, mask, bias=None):
+    def attention_mask(self, layout, mask, bias=None, future_keep=None):
         """The additive mask plus, in variants with it, eq:biased_attention's bias from b_c, and
-        with touch_offset its learned offset: (B or 1, 1 or heads, N, N)."""
+        with touch_offset its learned offset: (B or 1, 1 or heads, N, N). future_keep (B,) bool:
+        where False, that sample's action queries do not read its noisy future touch."""
         if bias is not None and self.cfg.parts.touch_bias:
             mask = mask + attn.bias_matrix(layout, bias)[:, None]
         if self.cfg.touch_offset:
             mask = mask + self.touch_offset[:, None, None] * attn.action_touch_keys(layout)
+        if future_keep is not None:
+            cut = attn.action_future_touch(layout).to(mask.device) & ~future_keep[:, None, None]
+            mask = mask.masked_fill(cut[:, None], -torch.inf)
         return mask
 
     def forward(self, batch: dict, generator=None, noise: dict | None = None) -> tuple:
@@ -732,6 +742,9 @@ class TactileWAM(nn.Module):
             # Its own stream keeps the other draws put; its draws are the same at any P.
             u = torch.rand(batch_size, generator=streams["touch"])
             noise["touch_keep"] = u >= cfg.touch_hidden_at(progress)
+        if cfg.future_touch_dropout and not sampling:
+            u = torch.rand(batch_size, generator=streams["future"])
+            noise["future_keep"] = u >= cfg.future_touch_dropout
         return noise
 
     def loss(self, batch: dict, generator=None, noise: dict | None = None) -> tuple:
@@ -754,7 +767,7 @@ class TactileWAM(nn.Module):
                   "state": batch["state"].to(dev)}
         targets = {"video": (zv[:, :, 1:], latent_valid),
                    "action": (action, batch["action_mask"].to(dev))}
-        bias = None
+        bias, future_keep = None, None
         if parts.tactile:
             zt = self.latents(batch, "tactile")
             inputs.update(clean_tactile=zt[:, :, :clean],
@@ -766,9 +779,10 @@ class TactileWAM(nn.Module):
             bias = touch["touch_bias"]
             keep = noise.get("touch_keep") if self.training else None  # dropout trains only
             inputs["touch_shown"] = self.touch_shown(bias, clean, keep)
+            future_keep = noise.get("future_keep") if self.training else None
         v = self.denoise(self.layout, inputs, self.layout.levels(sigma * cfg.train_levels),
                          self.text_context(batch["text_tokens"].to(dev)), self.rope,
-                         self.attention_mask(self.layout, self.mask, bias))
+                         self.attention_mask(self.layout, self.mask, bias, future_keep))
         weight = self.schedule.weights[noise["level"]]  # (B, C)
         losses = {k: weighted_mse(v[k], velocity_target(x0, noise[k]), weight, valid, c)
                   for k, (x0, valid) in targets.items()}

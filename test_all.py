@@ -922,6 +922,37 @@ def test_touch_dropout_draws_from_its_own_stream_and_trains_only():
             Config.preset("tiny", **bad)
 
 
+def test_future_touch_dropout_cuts_only_the_hidden_samples_actions_from_their_future_touch():
+    from train import draw_step, noise_streams
+
+    plain = TactileWAM(Config.preset("tiny", variant="camera_first"))
+    cut = TactileWAM(Config.preset("tiny", variant="camera_first", future_touch_dropout=0.5))
+    a, b = noise_streams(0), noise_streams(0)
+    for _ in range(3):  # its own stream: camera_first's draws stay put
+        (ia, na), (ib, nb) = draw_step(a, plain, 100, 512), draw_step(b, cut, 100, 512)
+        assert ia == ib and set(nb) - set(na) == {"future_keep"}
+        assert all(torch.equal(na[k], nb[k]) for k in na)
+        assert 0.44 < nb["future_keep"].float().mean() < 0.56
+    assert "future_keep" not in cut.draw_noise(2, sampling=True)
+    # Sample 0 hidden, sample 1 not: only sample 1's action velocities move with its future
+    # touch's noise (videoclean keeps the video from carrying it to the actions).
+    model = _perturb(cut)
+    batch, noise = example_batch(cut.cfg), _fixed_noise(model)
+    noise["future_keep"] = torch.tensor([False, True])
+    out = []
+    hook = model.action_head.register_forward_hook(lambda m, i, o: out.append(o.detach()))
+    for scale in (1.0, 3.0):
+        model.loss(batch, noise={**noise, "tactile": noise["tactile"] * scale})
+    hook.remove()
+    assert torch.equal(out[0][0], out[1][0]) and not torch.allclose(out[0][1], out[1][1])
+    model.eval()  # sampling and analyses always read the future touch
+    assert model.loss(batch, noise=noise)[1] == model.loss(
+        batch, noise={k: v for k, v in noise.items() if k != "future_keep"})[1]
+    for bad in (dict(future_touch_dropout=1.0), dict(future_touch_dropout=0.5, variant="rgb")):
+        with pytest.raises(ValueError, match="future_touch_dropout"):
+            Config.preset("tiny", **bad)
+
+
 def test_touch_warmup_hides_all_touch_first_then_falls_linearly_to_touch_dropout():
     from train import draw_step, noise_streams
 

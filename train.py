@@ -142,8 +142,10 @@ def noise_streams(seed: int) -> dict:
     """
     streams = {name: torch.Generator().manual_seed(seed * len(NOISE_STREAMS) + i)
                for i, name in enumerate(NOISE_STREAMS)}
-    # touch_dropout's draws, seeded apart so the five streams above keep their seeds.
-    return {**streams, "touch": torch.Generator().manual_seed((1 << 40) + seed)}
+    # touch_dropout's and future_touch_dropout's draws, seeded apart so the five streams above
+    # keep their seeds.
+    return {**streams, "touch": torch.Generator().manual_seed((1 << 40) + seed),
+            "future": torch.Generator().manual_seed((1 << 41) + seed)}
 
 
 # ----------------------------------------------------------------------------- checkpoints
