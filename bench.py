@@ -212,7 +212,8 @@ def model_speed(args):
             results[arm].append(run_arm(codes[code], worker, threads, variant, args))
     ms = {arm: statistics.median(t for r in rs for t in r["ms"]) for arm, rs in results.items()}
     fp32, bf16 = matmul_peak(torch.float32), matmul_peak(torch.bfloat16)
-    print(f"matmul 2048^3 on 2 threads: fp32 {fp32 / 1e9:.0f} GFLOP/s, bf16 {bf16 / 1e9:.0f}")
+    print(f"matmul 2048^3 on 2 threads: fp32 {fp32 / 1e9:.0f} GFLOP/s, bf16 {bf16 / 1e9:.1f} "
+          f"({torch.backends.cpu.get_cpu_capability()})")
     for variant in ("full", "naive", "rgb"):
         base = ms["step", BASELINE, 1, variant]
         ref = ms.get(("step", REFERENCE, 1, variant))
@@ -226,8 +227,9 @@ def model_speed(args):
                   f"{ms[arm]:6.1f} ms ({1000 / ms[arm]:5.1f} steps/s, x{base / ms[arm]:.2f} vs "
                   f"{BASELINE}{f', x{ref / ms[arm]:.2f} vs {REFERENCE}' if ref else ''}), "
                   f"loss {first['loss']:.7f}, {first['flops'] / 1e9:.2f} GFLOP "
-                  f"-> {rate / 1e9:.0f} GFLOP/s = {100 * rate / fp32:.0f} % of fp32 peak, "
-                  f"{100 * rate / bf16:.0f} % of bf16; peak RSS {first['rss_mb']:.0f} MB")
+                  f"-> {rate / 1e9:.0f} GFLOP/s = {100 * rate / fp32:.0f} % of fp32 peak"
+                  f"{f', {100 * rate / bf16:.0f} % of bf16' if bf16 > fp32 else ''}; "  # else emulated
+                  f"peak RSS {first['rss_mb']:.0f} MB")
     two = ms["step", "now", 2, "full"]
     one = ms["step", "now", 1, "full"]
     print(f"train step full, now, 2 threads: {two:.1f} ms (x{one / two:.2f}"
