@@ -124,11 +124,19 @@ def build_mask(layout: TokenLayout, videoclean: bool) -> torch.Tensor:
     return allowed | torch.eye(len(layout), dtype=torch.bool)
 
 
+def action_future_touch(layout: TokenLayout) -> torch.Tensor:
+    """(N, N) True where an action query meets a noisy future-touch key: what
+    Config.future_touch_dropout hides from some training samples; within a block, where
+    bias_matrix adds b_c."""
+    g = layout.group
+    return (g == ACTION)[:, None] & (g == FUTURE_TACTILE)[None, :]
+
+
 def bias_matrix(layout: TokenLayout, block_bias: torch.Tensor) -> torch.Tensor:
     """I^c b_c of eq:biased_attention: (B, C) block biases -> (B, N, N), b_i on the logits of
     each action query of block i reading a tactile key of block i (its noisy future touch)."""
-    g, b = layout.group, layout.block
-    hit = (g == ACTION)[:, None] & (g == FUTURE_TACTILE)[None, :] & (b[:, None] == b[None, :])
+    b = layout.block
+    hit = action_future_touch(layout) & (b[:, None] == b[None, :])
     index = (b - 1).clamp(min=0)[None].expand(block_bias.shape[0], -1)  # (B, N): each's block
     return hit[None] * block_bias.gather(1, index)[:, :, None]  # (1, N, N) * (B, N, 1)
 
@@ -138,13 +146,6 @@ def action_touch_keys(layout: TokenLayout) -> torch.Tensor:
     Config.touch_offset's learned offset adds to the logits."""
     g = layout.group
     return ((g == ACTION)[:, None] & is_touch(g)[None, :]).float()
-
-
-def action_future_touch(layout: TokenLayout) -> torch.Tensor:
-    """(N, N) True where an action query meets a noisy future-touch key: what
-    Config.future_touch_dropout hides from some training samples."""
-    g = layout.group
-    return (g == ACTION)[:, None] & (g == FUTURE_TACTILE)[None, :]
 
 
 def additive_mask(allowed: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
