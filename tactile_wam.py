@@ -85,6 +85,8 @@ class Config:
     touch_offset: float = 0.0  # not in the paper: start of a learned per-head offset on the
     # logits of action queries reading touch keys (0: none), to balance video and touch
     proxy_normalized: bool = False  # L_proxy on Phi / its spread on the demos (paper silent)
+    proxy_samples: int = 0  # not in the paper: L_proxy decodes only a batch's first k samples
+    # (0: all); the batch is shuffled, so their mean estimates the batch's at k/B of the decode
     # touch-aware bias (eq:force_score, eq:bias_map): the paper gives no values; these suit the
     # tiny preset's Phi (64 x 32 mosaics, anchors 4 frames apart), not derived for the full one
     bias_alpha: float = 2.0
@@ -127,6 +129,9 @@ class Config:
         if self.touch_offset > 0 or (self.touch_offset and not self.parts.tactile):
             raise ValueError(f"touch_offset must be <= 0, and 0 without touch, got "
                              f"{self.touch_offset=} for {self.variant=}")
+        if self.proxy_samples < 0:
+            raise ValueError(f"proxy_samples must be >= 0 (0: the whole batch), got "
+                             f"{self.proxy_samples=}")
         if self.parts.gate and min(self.bias_alpha, self.bias_max) <= 0:  # the gate reads b_c > 0
             raise ValueError(f"the gate needs bias_alpha, bias_max > 0, got {self.bias_alpha=}")
         if self.attention not in ("sdpa", "flex"):
@@ -787,11 +792,12 @@ class TactileWAM(nn.Module):
         losses = {k: weighted_mse(v[k], velocity_target(x0, noise[k]), weight, valid, c)
                   for k, (x0, valid) in targets.items()}
         if parts.proxy_loss:  # transition k (frame k - 1 -> k) is valid when frame k is
-            x0_hat = predict_x0(inputs["tactile"], v["tactile"], s_lat)
-            f_hat = proxy.predicted_proxy(self.vae, zt, x0_hat, c, lpb)
+            k = cfg.proxy_samples or b
+            x0_hat = predict_x0(inputs["tactile"][:k], v["tactile"][:k], s_lat[:k])
+            f_hat = proxy.predicted_proxy(self.vae, zt[:k], x0_hat, c, lpb)
             scale = self.proxy_scale if cfg.proxy_normalized else 1.0
-            losses["proxy"] = proxy.proxy_loss(f_hat / scale, touch["tactile_proxy"] / scale,
-                                               frame_valid[:, 1:].unflatten(1, (c, -1)))
+            losses["proxy"] = proxy.proxy_loss(f_hat / scale, touch["tactile_proxy"][:k] / scale,
+                                               frame_valid[:k, 1:].unflatten(1, (c, -1)))
         lambdas = {"video": 1, "action": 1, "tactile": cfg.lambda_tactile,
                    "proxy": cfg.lambda_proxy}
         total = sum(lambdas[k] * x for k, x in losses.items())  # eq:total_loss

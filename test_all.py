@@ -606,6 +606,24 @@ def test_proxy_weight_is_applied_exactly_once():
                                         rel=1e-6)
 
 
+def test_proxy_samples_decodes_only_the_first_k_samples():
+    cfg = Config.preset("tiny", proxy_samples=1)
+    torch.manual_seed(0)
+    model = _perturb(TactileWAM(cfg))
+    batch, noise = example_batch(cfg), _fixed_noise(model)
+    logs = model.loss(batch, noise=noise)[1]
+    model.cfg = Config.preset("tiny")  # the whole batch of one: the same proxy term
+    first = {k: v[:1] for k, v in batch.items()}
+    alone = model.loss(first, noise={k: v[:1] for k, v in noise.items()})[1]
+    assert logs["proxy"] == pytest.approx(alone["proxy"], rel=1e-5)
+    whole = model.loss(batch, noise=noise)[1]
+    assert whole["proxy"] != pytest.approx(logs["proxy"], rel=1e-3)  # sample 2 counts then
+    for key in ("video", "tactile", "action"):
+        assert logs[key] == pytest.approx(whole[key], rel=1e-6)
+    with pytest.raises(ValueError, match="proxy_samples"):
+        Config.preset("tiny", proxy_samples=-1)
+
+
 def test_frames_past_the_episode_end_are_not_trained():
     cfg = Config.preset("tiny")
     model = _perturb(TactileWAM(cfg))
