@@ -248,6 +248,8 @@ def model_speed(args):
 QUALITY_STEPS, QUALITY = 12000, (30, 29, 38)
 BASELINE_DEFAULT = dict(steps=6000, batch_size=8)
 QUALITY_RECORDS = "results/choices/peg-full-s{seed}-default-*.json"  # one per commit
+# The 12000-step recipe again under today's seated success test (QUALITY used the old one).
+TARGET_RECORDS = "results/choices/peg-full-s{seed}-12000steps-*.json"
 
 
 def time_to_quality(now_ms: float, base_ms: float):
@@ -266,19 +268,26 @@ def time_to_quality(now_ms: float, base_ms: float):
           f"{now_ms:.1f} ms = {minutes['now']:.1f} min; {BASELINE} {BASELINE_DEFAULT['steps']} "
           f"steps of batch 8 x {base_ms:.1f} ms = {minutes[BASELINE]:.1f} min "
           f"(x{minutes[BASELINE] / minutes['now']:.2f})")
+    def records(pattern):
+        for seed in (42, 43, 44):
+            for path in sorted(glob.glob(pattern.format(seed=seed))):
+                with open(path) as f:
+                    yield seed, json.load(f)
+
     got, best = [], {}
-    for seed in (42, 43, 44):
-        for path in sorted(glob.glob(QUALITY_RECORDS.format(seed=seed))):
-            with open(path) as f:
-                r = json.load(f)
-            got.append(f"s{seed} {r['validation_successes']} ({r['commit']})")
-            best[seed] = max(best.get(seed, 0), r["validation_successes"])
+    for seed, r in records(QUALITY_RECORDS):
+        got.append(f"s{seed} {r['validation_successes']} ({r['commit']})")
+        best[seed] = max(best.get(seed, 0), r["validation_successes"])
     reached = all(best.get(seed, -1) >= q for seed, q in zip((42, 43, 44), QUALITY))
     now_text = (f"{minutes['now']:.1f} min (x{minutes['quality'] / minutes['now']:.2f})"
                 if reached else "not reached at its default")
     print(f"time to quality (peg full validation {' / '.join(map(str, QUALITY))} of 50 at seeds "
           f"42-44): {BASELINE} {QUALITY_STEPS} steps = {minutes['quality']:.1f} min; now "
           f"{now_text}; records {', '.join(got) or 'none'} ({QUALITY_RECORDS.format(seed='*')})")
+    again = [f"s{seed} {r['validation_successes']} ({r['commit']})"
+             for seed, r in records(TARGET_RECORDS)]
+    print(f"the {QUALITY_STEPS}-step recipe under today's success test: "
+          f"{', '.join(again) or 'none'} ({TARGET_RECORDS.format(seed='*')})")
 
 
 # ----------------------------------------------------------------------------- envs
