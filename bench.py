@@ -228,7 +228,8 @@ def model_speed(args):
                   f"{BASELINE}{f', x{ref / ms[arm]:.2f} vs {REFERENCE}' if ref else ''}), "
                   f"loss {first['loss']:.7f}, {first['flops'] / 1e9:.2f} GFLOP "
                   f"-> {rate / 1e9:.0f} GFLOP/s = {100 * rate / fp32:.0f} % of fp32 peak"
-                  f"{f', {100 * rate / bf16:.0f} % of bf16' if bf16 > fp32 else ''}; "  # else emulated
+                  # a share of the bf16 peak only where bf16 is not emulated
+                  f"{f', {100 * rate / bf16:.0f} % of bf16' if bf16 > fp32 else ''}; "
                   f"peak RSS {first['rss_mb']:.0f} MB")
     two = ms["step", "now", 2, "full"]
     one = ms["step", "now", 1, "full"]
@@ -268,6 +269,7 @@ def time_to_quality(now_ms: float, base_ms: float):
           f"{now_ms:.1f} ms = {minutes['now']:.1f} min; {BASELINE} {BASELINE_DEFAULT['steps']} "
           f"steps of batch 8 x {base_ms:.1f} ms = {minutes[BASELINE]:.1f} min "
           f"(x{minutes[BASELINE] / minutes['now']:.2f})")
+
     def records(pattern):
         for seed in (42, 43, 44):
             for path in sorted(glob.glob(pattern.format(seed=seed))):
