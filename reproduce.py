@@ -5,7 +5,6 @@
     python reproduce.py report              # RESULTS.md and figures from what has finished
     python reproduce.py --small             # a task, two variants, a few steps (the test)
     python reproduce.py --steps 12000       # the same plan at another schedule, kept apart
-    python reproduce.py --recipe vphi       # ... with the Phi-trained VAE and normalised proxy
 
 Each run trains one (task, variant, training seed) with the default tiny recipe, then
 evaluates it on 100 evaluation seeds and 50 validation seeds and measures its touch reliance.
@@ -30,25 +29,28 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS_DIR = "results"
 SEEDS = (42, 43, 44)  # training seeds; 42 is train.py's default
-VARIANT_ORDER = ("rgb", "naive", "videoclean", "full", "camera_first", "gated", "force_only",
-                 "bias_only", "no_videoclean")  # the paper's ladder, the remedies, the components
+VARIANT_ORDER = ("rgb", "naive", "videoclean", "full", "force_only", "bias_only",
+                 "no_videoclean")  # the paper's ladder, then its components
 EVAL_TRIALS, VAL_TRIALS = 100, 50
 RELIANCE_PAIRS = 12
-PAIRS = (("full", "rgb"), ("camera_first", "rgb"), ("videoclean", "naive"), ("naive", "rgb"),
-         ("full", "videoclean"), ("force_only", "bias_only"))  # the report's paired differences
-TIERS = (("rgb", "full", "camera_first", "naive", "videoclean"), ("force_only", "bias_only"),
-         ("no_videoclean",))  # the headline pairs and the ladder, then the components
-# Recipes under test: extra train.py arguments, their runs and records kept apart by name.
-RECIPES = {"vphi": ("--vae-steps", "3000", "--vae-phi", "1", "--set", "proxy_normalized=True")}
-KIND_FIRST = ("peg", "sort", "lift", "search")  # insertion, property, force, search; then the rest
+PAIRS = (("full", "rgb"), ("videoclean", "naive"), ("naive", "rgb"), ("full", "videoclean"),
+         ("force_only", "bias_only"))  # the report's paired differences
+TIERS = (("rgb", "full"), ("naive", "videoclean"), ("force_only", "bias_only"),
+         ("no_videoclean",))  # the headline pair, the ladder's middle, the components
+# The ladder's cells: its variants on the tasks that need touch, the headline pair on the control
+# task, the proxy's components where it matters most (insertion, search).
+LADDER = {"peg": VARIANT_ORDER[:6], "search": VARIANT_ORDER[:6],
+          "lift": VARIANT_ORDER[:4], "sort": VARIANT_ORDER[:4], "pick": ("rgb", "full")}
+KIND_FIRST = ("peg", "search", "sort", "lift")  # insertion, search, property, force; then the rest
 
 
 def plan(tasks, variants, seeds):
-    """Runs in priority order: a training seed at a time, and within it a tier of variants
-    task by task (one task of each kind first), so a sweep cut short holds whole ladders."""
+    """Runs in priority order: a training seed at a time, within it a tier of variants, a variant
+    at a time over the tasks (so two runs side by side rarely share a task's demos and VAE), and
+    only the ladder's cells (LADDER) of tasks it names."""
     tasks = sorted(tasks, key=lambda t: KIND_FIRST.index(t) if t in KIND_FIRST else 99)
-    return [(t, v, s) for s in seeds for tier in TIERS for t in tasks for v in tier
-            if v in variants]
+    return [(t, v, s) for s in seeds for tier in TIERS for v in tier for t in tasks
+            if v in variants and v in LADDER.get(t, ())]
 
 
 def code_commit() -> str:
@@ -148,9 +150,7 @@ def one_run(task, variant, seed, opts):
 def sweep(opts):
     from tasks import TASKS
 
-    tasks = opts.tasks.split(",") if opts.tasks else (
-        [n for n, t in TASKS.items() if t.needs_touch] +
-        [n for n, t in TASKS.items() if not t.needs_touch])
+    tasks = opts.tasks.split(",") if opts.tasks else list(LADDER)
     runs = plan(tasks, opts.variants.split(","), opts.seeds)
     todo = [r for r in runs if not os.path.exists(record_path(*r, root=opts.results))]
     if todo and code_commit().endswith("+dirty") and not opts.small:
@@ -1071,19 +1071,11 @@ def options(argv=None):
                    help="touch-ablation: which of " + ", ".join(TOUCH_ABLATIONS) + " to run")
     p.add_argument("--steps", type=int, help="train this many steps, not the preset's 6000: a "
                    "recipe under test, with its own runs/rep-*-steps<n> and results/steps-<n>/")
-    p.add_argument("--recipe", choices=sorted(RECIPES), help="train with a recipe of RECIPES "
-                   "(vphi: the Phi-trained VAE stand-in and the normalised proxy), with its "
-                   "own runs/rep-*-<recipe> and results/<recipe>/")
     opts = p.parse_args(argv)
-    if opts.small and (opts.steps or opts.recipe):  # --small brings its own 3 steps and folders
-        p.error("--small excludes --steps and --recipe: --small trains 3 steps into "
-                "runs/rep-*-small")
+    if opts.small and opts.steps:  # --small brings its own 3 steps and folders
+        p.error("--small excludes --steps: --small trains 3 steps into runs/rep-*-small")
     opts.train_args, opts.demo_episodes, opts.suffix = [], 200, ""
     names, folders = [], []  # kept apart: the preset's records never mix with another recipe's
-    if opts.recipe:
-        opts.train_args += RECIPES[opts.recipe]
-        names += [opts.recipe]
-        folders += [opts.recipe]
     if opts.steps:
         opts.train_args += ["--steps", str(opts.steps)]
         names += [f"steps{opts.steps}"]

@@ -39,11 +39,6 @@ VARIANTS = {
     "no_videoclean": Variant(True, False, True, True),
     "force_only": Variant(True, True, True, False),
     "bias_only": Variant(True, True, False, True),
-    "gated": Variant(True, True, True, True, gate=True),  # `full` plus the contact gate
-    # `full` with the camera first: touch hidden from every sample at step 0, then from fewer
-    # until 10 % at the end, and a lighter touch loss, so the camera's part is learned too
-    "camera_first": Variant(True, True, True, True, sets=(
-        ("touch_dropout", 0.1), ("touch_warmup", 1.0), ("lambda_tactile", 0.1))),
 }
 
 
@@ -75,16 +70,16 @@ class Config:
     shift: float = 5.0  # Wan's sigma shift, s' = shift s / (1 + (shift - 1) s)
     sample_steps: int = 10  # Euler steps per block at inference (DreamZero: 16 UniPC, CFG 5)
     execute: int = 8  # actions executed from each predicted chunk before replanning
-    lambda_tactile: float = 1.0  # lambda_tau of eq:total_loss; the paper gives no value
+    lambda_tactile: float = 0.1  # lambda_tau of eq:total_loss; the paper gives no value
     lambda_proxy: float = 0.05  # eq:force_loss
-    touch_dropout: float = 0.0  # not in the paper: P(a sample's touch history is hidden)
-    touch_warmup: float = 0.0  # not in the paper: the first fraction of training, over which
+    touch_dropout: float = 0.1  # P(a sample's touch history is hidden), as N0-TWAM's p = 0.1
+    touch_warmup: float = 1.0  # not in the paper: the first fraction of training, over which
     # that P falls linearly from 1 to touch_dropout (the camera learns first)
     future_touch_dropout: float = 0.0  # not in the paper: P(a sample's action queries may not
     # read its noisy future touch in training), so the camera also carries the grip decisions
     touch_offset: float = 0.0  # not in the paper: start of a learned per-head offset on the
     # logits of action queries reading touch keys (0: none), to balance video and touch
-    proxy_normalized: bool = False  # L_proxy on Phi / its spread on the demos (paper silent)
+    proxy_normalized: bool = True  # L_proxy on Phi / its spread on the demos (paper silent)
     proxy_samples: int = 0  # not in the paper: L_proxy decodes only a batch's first k samples
     # (0: all); the batch is shuffled, so their mean estimates the batch's at k/B of the decode
     # touch-aware bias (eq:force_score, eq:bias_map): the paper gives no values; these suit the
@@ -116,12 +111,10 @@ class Config:
                              f"({self.frames_per_block}), got {self.actions_per_block=}")
         if not 1 <= self.execute <= self.actions_per_block:
             raise ValueError(f"execute must be in 1..{self.actions_per_block}, got {self.execute=}")
-        if not 0 <= self.touch_dropout < 1 or (self.touch_dropout and not self.parts.tactile):
-            raise ValueError(f"touch_dropout must be in [0, 1), and 0 without touch, got "
-                             f"{self.touch_dropout=} for {self.variant=}")
-        if not 0 <= self.touch_warmup <= 1 or (self.touch_warmup and not self.parts.tactile):
-            raise ValueError(f"touch_warmup must be in [0, 1], and 0 without touch, got "
-                             f"{self.touch_warmup=} for {self.variant=}")
+        if not 0 <= self.touch_dropout < 1:
+            raise ValueError(f"touch_dropout must be in [0, 1), got {self.touch_dropout=}")
+        if not 0 <= self.touch_warmup <= 1:
+            raise ValueError(f"touch_warmup must be in [0, 1], got {self.touch_warmup=}")
         if not 0 <= self.future_touch_dropout < 1 or (self.future_touch_dropout
                                                        and not self.parts.tactile):
             raise ValueError(f"future_touch_dropout must be in [0, 1), and 0 without touch, got "
@@ -152,7 +145,7 @@ class Config:
     @property
     def drops_touch(self) -> bool:
         """Whether training hides touch history at random (touch_dropout, touch_warmup)."""
-        return bool(self.touch_dropout or self.touch_warmup)
+        return self.parts.tactile and bool(self.touch_dropout or self.touch_warmup)
 
     def touch_hidden_at(self, progress: float) -> float:
         """P(a sample's touch history is hidden), `progress` of the way through training."""

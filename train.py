@@ -33,7 +33,7 @@ SEED = 42
 DATA_DIR = "data"
 # What a preset trains by default; every value can be overridden on the command line.
 TRAIN_DEFAULTS = {
-    "tiny": dict(episodes=200, steps=6000, batch_size=8, lr=1e-3, vae_steps=600, vae_phi=0.0,
+    "tiny": dict(episodes=200, steps=6000, batch_size=8, lr=1e-3, vae_steps=3000, vae_phi=1.0,
                  ema=0.999),
     # App. B: 8 GPUs x micro-batch 1 = a global batch of 8.
     "full": dict(episodes=800, steps=60000, batch_size=8, lr=1e-5, vae_steps=0, vae_phi=0.0,
