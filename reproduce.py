@@ -16,7 +16,6 @@ variant of that seed, so variants compare paired: same data, same evaluation see
 import argparse
 import json
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -25,6 +24,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
+
+import cli
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS_DIR = "results"
@@ -42,6 +43,9 @@ TIERS = (("rgb", "full"), ("naive", "videoclean"), ("force_only", "bias_only"),
 LADDER = {"peg": VARIANT_ORDER[:6], "search": VARIANT_ORDER[:6],
           "lift": VARIANT_ORDER[:4], "sort": VARIANT_ORDER[:4], "pick": ("rgb", "full")}
 KIND_FIRST = ("peg", "search", "sort", "lift")  # insertion, search, property, force; then the rest
+# The commits whose loss fixture equals today's code: the report counts only their records.
+SAME_LOSSES = ("8e5a317", "3b87e3c", "588102c", "d446dc6")
+JOIN_SEED, JOIN_SHARE = 42, 0.05  # a task outside LADDER joins it above this validation share
 
 
 def plan(tasks, variants, seeds):
@@ -72,8 +76,8 @@ def record_path(task, variant, seed, root=RESULTS_DIR):
 
 
 def run_name(task, variant, seed, suffix=""):
-    """The run's folder under runs/ (suffix '-small' for the CI mode, '-<recipe>' and
-    '-steps<n>' for a recipe or schedule under test)."""
+    """The run's folder under runs/ (suffix '-small' for the CI mode, '-steps<n>' for a
+    schedule under test)."""
     return f"rep-{task}-{variant}-s{seed}{suffix}"
 
 
@@ -148,10 +152,8 @@ def one_run(task, variant, seed, opts):
 
 
 def sweep(opts):
-    from tasks import TASKS
-
-    tasks = opts.tasks.split(",") if opts.tasks else list(LADDER)
-    runs = plan(tasks, opts.variants.split(","), opts.seeds)
+    tasks = opts.tasks or list(LADDER)
+    runs = plan(tasks, opts.variants, opts.seeds)
     todo = [r for r in runs if not os.path.exists(record_path(*r, root=opts.results))]
     if todo and code_commit().endswith("+dirty") and not opts.small:
         raise SystemExit("commit the code first: every record names the clean commit that "
@@ -181,13 +183,13 @@ def agreement_models(res) -> set:
 
 
 def diagnostics(tasks, opts):
-    """Table 3's agreement for every (task, seed) with rgb and at least one more ladder run
-    (TIERS[0]) finished, over all of them; rewritten when a later call has finished more of
-    the ladder. Then the misalignment once (skipped when its JSON exists)."""
+    """Table 3's agreement for every (task, seed) with rgb and at least one more run of the
+    paper's ladder (VARIANT_ORDER[:4]) finished, over all of them; rewritten when a later call
+    has finished more of the ladder. Then the misalignment once (skipped when its JSON exists)."""
     for task in tasks:
         for seed in opts.seeds:
             out = os.path.join(opts.results, f"agreement-{task}-s{seed}.json")
-            ladder = [v for v in TIERS[0]
+            ladder = [v for v in VARIANT_ORDER[:4]
                       if os.path.exists(record_path(task, v, seed, opts.results))]
             if "rgb" not in ladder or len(ladder) < 2:
                 continue
@@ -268,85 +270,6 @@ def reliance(ckpt_path, pairs, seed=0):
     return {k: float(np.mean(v)) for k, v in moves.items()} | {"samples": len(moves["touch"])}
 
 
-def endings(ckpt_path, trials):
-    """How a run's validation trials end (`eval.ending`: the hidden answer, peak force, last
-    grip, where the TCP and the held object are), per trial."""
-    from eval import VALIDATION_SEED_BASE, run_trials
-    from train import load_checkpoint, model_from_checkpoint
-
-    torch.set_num_threads(1)
-    ckpt = load_checkpoint(ckpt_path)
-    model = model_from_checkpoint(ckpt, "raw")
-    return run_trials(ckpt["tasks"][0], "model", trials, False, model,
-                      size=model.cfg.image_size, seed_base=VALIDATION_SEED_BASE)
-
-
-def by_hidden(task, root=RESULTS_DIR, trials=EVAL_TRIALS, bins=3):
-    """Where a task's runs succeed: each recorded run's evaluation successes by the hidden
-    variables of the evaluation seeds, per category, or per quantile bin of the magnitude (a
-    signed offset or tilt is as hard either way). A policy that reads touch should lose little
-    where the hidden value is large; one that plays the average loses most there.
-    The scripted expert and its touch-blind twin (`eval.py --policy blind`) are the first rows:
-    where the blind one fails is where touch must tell. A run's touch ablations
-    (`touch-ablation`), where measured, follow as "<variant>-s<seed> <ablation>"; swapped runs
-    are also split, beside their observed twins, by how far the shown grasp's value is from
-    the true one ("<variable> shown - true").
-    {variable: {"bins": labels, "trials": per bin, "runs": {"<variant>-s<seed>": per bin}}}."""
-    from eval import EVAL_SEED_BASE, SWAP_SEED_SHIFT, run_trials
-    from tasks import make
-
-    env, hidden = make(task), []
-    for i in range(trials):
-        env.reset(seed=EVAL_SEED_BASE + i)
-        hidden.append(env.hidden())
-    runs = {policy: [t["success"] for t in run_trials(task, policy, trials, False)]
-            for policy in ("expert", "blind")}
-    runs |= {f"{r['variant']}-s{r['seed']}": r["eval"][:trials] for r in load_records(root)
-             if r["task"] == task and len(r["eval"]) >= trials}
-    twins = {}  # each ablation's model with the observed touch
-    ablations = load_touch_ablations(root, trials, keep=lambda r: r["task"] == task)
-    for (_, variant), by_touch in ablations.items():
-        for seed in by_touch["observed"]:
-            for touch in TOUCH_ABLATIONS:
-                ok = by_touch.get(touch, {}).get(seed)
-                if ok is not None and len(ok) >= trials:
-                    runs[f"{variant}-s{seed} {touch}"] = ok.tolist()
-                    twins[f"{variant}-s{seed} {touch}"] = by_touch["observed"][seed].tolist()
-    out, shown = {}, []
-    swapped = {k: v for k, v in runs.items() if k.endswith(" swapped")}
-    if swapped:  # the grasp each swapped trial was shown (eval.SWAP_SEED_SHIFT)
-        for i in range(trials):
-            env.reset(seed=EVAL_SEED_BASE + SWAP_SEED_SHIFT + i)
-            shown.append(env.hidden())
-
-    def split(name, x, rows):
-        if x.dtype.kind == "b":  # whether a category was shown right
-            group, labels = x.astype(int), [f"{name}: same", f"{name}: different"]
-        elif x.dtype.kind in "iu":  # a category
-            values = sorted(set(x.tolist()))
-            group, labels = np.searchsorted(values, x), [f"{name} {v}" for v in values]
-        else:
-            edges = np.quantile(np.abs(x), np.arange(1, bins) / bins)
-            group = np.digitize(np.abs(x), edges)
-            bounds = [0.0, *edges.tolist(), float(np.abs(x).max())]
-            labels = [f"|{name}| {lo:.4g}-{hi:.4g}" for lo, hi in zip(bounds, bounds[1:])]
-        count = lambda ok: np.bincount(group, np.asarray(ok, float), len(labels)).astype(int)
-        return {"bins": labels, "trials": np.bincount(group, minlength=len(labels)).tolist(),
-                "runs": {run_: count(ok).tolist() for run_, ok in rows.items()}}
-
-    for name in hidden[0]:
-        x = np.array([h[name] for h in hidden])
-        out[name] = split(name, x, runs)
-        if swapped:  # does a swapped run fail as far as the grasp it was shown is wrong?
-            y = np.array([h[name] for h in shown])
-            wrong = (x != y) if x.dtype.kind in "iub" else x - y
-            rows = {}
-            for k, ok in swapped.items():
-                rows |= {k.removesuffix(" swapped"): twins[k], k: ok}
-            out[f"{name} shown - true"] = split(f"{name} shown - true", wrong, rows)
-    return out
-
-
 TOUCH_ABLATIONS = ("frozen", "swapped", "rest")  # eval.py --touch: what the model is shown
 
 
@@ -356,10 +279,7 @@ def ablation_path(task, variant, seed, touch, root=RESULTS_DIR):
 
 def ablation_list(text) -> list:
     """--ablations: a comma-separated subset of TOUCH_ABLATIONS, kept in their order."""
-    asked = text.split(",")
-    if set(asked) - set(TOUCH_ABLATIONS):
-        raise argparse.ArgumentTypeError(f"expected some of {','.join(TOUCH_ABLATIONS)}, "
-                                         f"got {text!r}")
+    asked = cli.comma_list(cli.one_of(TOUCH_ABLATIONS, "ablation"), "ablation")(text)
     return [a for a in TOUCH_ABLATIONS if a in asked]
 
 
@@ -380,11 +300,10 @@ def touch_ablation(opts):
     import eval as evaluation
     from tasks import make
 
-    tasks = opts.tasks.split(",") if opts.tasks else None
     chosen, at_rest = set(), {}
     for r in load_records(opts.results):
-        if (r["variant"] == "rgb" or r["variant"] not in opts.variants.split(",")
-                or r["seed"] not in opts.seeds or (tasks and r["task"] not in tasks)
+        if (r["variant"] == "rgb" or r["variant"] not in opts.variants
+                or r["seed"] not in opts.seeds or (opts.tasks and r["task"] not in opts.tasks)
                 or not os.path.exists(r["ckpt"])):
             continue
         if r["task"] not in at_rest:
@@ -471,254 +390,6 @@ def touch_ablation_lines(res) -> list:
         lines.append(f"| {task} | {variant} | {','.join(map(str, seeds))} | "
                      f"{total('observed')} of {n} | " + " | ".join(cells) + " |")
     return lines
-
-
-ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "grip")
-GRIP_EVENT = 0.5  # a quarter of the grip's normalised range (2): a closing or an opening
-
-
-def grip_events(made, change, ok):
-    """{closing, opening: {events, share_made}} over the elements `ok` whose label changes by
-    more than GRIP_EVENT up or down; made: the share of each change the prediction makes."""
-    out = {}
-    for name, event in (("closing", ok & (change > GRIP_EVENT)),
-                        ("opening", ok & (change < -GRIP_EVENT))):
-        if event.any():
-            out[name] = {"events": int(event.sum()),
-                         "share_made": round(float(made[event].mean()), 3)}
-    return out
-
-
-OFFLINE_SEED = 4242  # collection seed of the held-out demos (train.py's default is 42)
-
-
-def held_out_windows(ckpt_path, episodes):
-    """(model with raw weights, its task, train.Windows of `episodes` expert demos collected
-    with OFFLINE_SEED, normalised as the run's training data) for the offline diagnostics."""
-    import train
-    from train import load_checkpoint, model_from_checkpoint
-
-    torch.set_num_threads(1)
-    ckpt = load_checkpoint(ckpt_path)
-    model, task = model_from_checkpoint(ckpt, "raw"), ckpt["tasks"][0]
-    demos = train.demos(task, episodes, OFFLINE_SEED, model.cfg.image_size)
-    return model, task, train.Windows(demos, model.cfg, ckpt["normalization"], model.cfg.text_len)
-
-
-@torch.no_grad()
-def proxy_floor(ckpt_path, episodes, every=3):
-    """What the proxy loss can reach through the run's frozen VAE: Phi of the decoded *true*
-    touch latents (predicted_proxy with the truth as x0_hat) against F*, each of Phi's numbers
-    over its spread on these windows, on every `every`-th window of `episodes` held-out demos.
-    floor: the SmoothL1 of a perfect latent prediction; zero: that of predicting Phi = 0;
-    corr and std_ratio: decoded against true, per number [ux_L, uy_L, div_L, ux_R, uy_R, div_R]."""
-    import proxy
-    from train import proxy_spread
-
-    model, _, data = held_out_windows(ckpt_path, episodes)
-    cfg, b = model.cfg, data.batch(list(range(0, len(data), every)))
-    zt = model.encode(b["tactile"], cfg.tactile_size)[0]
-    f_star = model.touch_targets(b["tactile"], b["tactile_prev"])["tactile_proxy"]
-    f = proxy.predicted_proxy(model.vae, zt, zt[:, :, 1:], cfg.blocks, cfg.latents_per_block)
-    valid = b["frame_valid"][:, 1:].unflatten(1, (cfg.blocks, -1))
-    spread = proxy_spread(f_star[valid])
-    pairs = [torch.stack([f[valid][:, k], f_star[valid][:, k]]) for k in range(6)]
-    return {"ckpt": ckpt_path, "held_out_demos": episodes, "windows": len(zt),
-            "floor": round(proxy.proxy_loss(f / spread, f_star / spread, valid).item(), 4),
-            "zero": round(proxy.proxy_loss(0 * f, f_star / spread, valid).item(), 4),
-            "corr": [round(torch.corrcoef(p)[0, 1].item(), 3) for p in pairs],
-            "std_ratio": [round((p[0].std() / p[1].std()).item(), 3) for p in pairs]}
-
-
-@torch.no_grad()
-def offline(ckpt_path, episodes, draws=4, touch="observed"):
-    """Teacher-forced action fit on held-out demos: does the model predict the expert's labels
-    where it is given the expert's own observations? Every window of `episodes` noise-injected
-    expert demos (collected with OFFLINE_SEED), every block's context as the policy builds it,
-    the mean of `draws` sampled chunks, its executed actions against the labels, per used dim:
-      r2         R^2 of the actions (1 is perfect, 0 the labels' mean);
-      r2_change  R^2 of the change from the previous step's label, which the state all but
-                 shows (the grip, say): the part of the decision that persistence does not make.
-      grip       where the grip label changes (|change| > GRIP_EVENT in normalised units),
-                 per direction, the share of the change the prediction makes (1: all of it,
-                 0: it repeats the previous grip, as a copycat policy does); elsewhere, the
-                 share of steps where the prediction moves the grip that far on its own.
-    A touch model that uses touch should beat rgb on the dims that touch decides; if it does
-    here and not in closed loop, the gap is compounding error, not learning.
-    Interventions (touch models):
-      rest          every window shows the resting gel (the first frame of the first demo) in
-                    place of the observed touch: what the model reads off contact;
-      future-truth  at every Euler step the block's future touch is replaced by the demo's own
-                    future, noised to the step's level (inpainting): does the action follow
-                    the future touch it generates?
-      future-held   the same with the block's last observed touch latent repeated: the future
-                    in which nothing changes."""
-    model, task, data = held_out_windows(ckpt_path, episodes)
-    cfg = model.cfg
-    rest = torch.from_numpy(np.moveaxis(data.episodes[0]["tactile"][0], -1, 0).copy())
-    clamp, denoise = {}, model.denoise
-    if touch.startswith("future"):
-        sigmas = model.schedule.inference_sigmas(cfg.sample_steps).tolist()
-
-        def clamped(layout, inputs, *args):
-            if "clean_video" not in inputs:  # an Euler step's call (the past is cached)
-                s = sigmas[clamp["step"] % cfg.sample_steps]
-                z = clamp["future"]
-                inputs = {**inputs, "tactile": (1 - s) * z + s * torch.randn(
-                    z.shape, generator=g)}
-                clamp["step"] += 1
-            return denoise(layout, inputs, *args)
-
-        model.denoise = clamped
-    g, n, apb = torch.Generator().manual_seed(0), cfg.frames_per_block, cfg.actions_per_block
-    rows = {"pred": [], "label": [], "prev": [], "valid": [], "has_prev": []}
-    try:
-        for lo in range(0, len(data), 64):
-            b = data.batch(range(lo, min(lo + 64, len(data))))
-            if touch == "rest":
-                b["tactile"] = rest.expand_as(b["tactile"]).clone()
-                b["tactile_prev"] = rest.expand_as(b["tactile_prev"]).clone()
-            if touch.startswith("future"):
-                zt, _ = model.encode(b["tactile"], cfg.tactile_size)  # (B, z, 1 + C L, h, w)
-            for block in range(1, cfg.blocks + 1):
-                past = 1 + (block - 1) * n
-                obs = {"video": b["video"][:, :past], "tactile": b["tactile"][:, :past],
-                       "tactile_prev": b["tactile_prev"], "state": b["state"][:, block - 1],
-                       "text_tokens": b["text_tokens"]}
-                if touch.startswith("future"):
-                    lpb, last = cfg.latents_per_block, (block - 1) * cfg.latents_per_block
-                    clamp["step"], clamp["future"] = 0, (
-                        zt[:, :, last + 1:last + 1 + lpb] if touch == "future-truth"
-                        else zt[:, :, last:last + 1].expand(-1, -1, lpb, -1, -1))
-                chunk = torch.stack([model.sample(obs, block, generator=g)["action_normalized"]
-                                     for _ in range(draws)]).mean(0)
-                j = torch.arange(cfg.execute) + (block - 1) * apb  # executed actions' indices
-                rows["pred"].append(chunk[:, :cfg.execute])
-                rows["label"].append(b["action"][:, j])
-                rows["prev"].append(b["action"][:, (j - 1).clamp(min=0)])
-                rows["valid"].append(b["action_mask"][:, j])
-                rows["has_prev"].append(b["action_mask"][:, (j - 1).clamp(min=0)]
-                                        & (j > 0)[:, None])
-    finally:
-        model.denoise = denoise
-    r = {k: torch.cat(v).flatten(0, 1).double() for k, v in rows.items()}
-    fit = {"r2": {}, "r2_change": {}}
-    for d, name in enumerate(ACTION_NAMES):
-        for key, ok, base in (("r2", r["valid"][:, d] > 0, torch.zeros_like(r["prev"][:, d])),
-                              ("r2_change", (r["valid"][:, d] * r["has_prev"][:, d]) > 0,
-                               r["prev"][:, d])):
-            y, p = r["label"][ok, d] - base[ok], r["pred"][ok, d] - base[ok]
-            spread = (y - y.mean()).square().sum()
-            if ok.sum() > 1 and spread > 0:  # else a dim the task does not use, or constant
-                fit[key][name] = round(1 - float((p - y).square().sum() / spread), 4)
-    gi = ACTION_NAMES.index("grip")
-    ok = (r["valid"][:, gi] * r["has_prev"][:, gi]) > 0
-    change, moved = r["label"][:, gi] - r["prev"][:, gi], r["pred"][:, gi] - r["prev"][:, gi]
-    events = grip_events(moved / change, change, ok)
-    if events:
-        still = ok & (change.abs() <= GRIP_EVENT)
-        fit["grip"] = {**events, "moves_on_its_own": round(
-            float((moved[still].abs() > GRIP_EVENT).double().mean()), 4)}
-    return {"task": task, "variant": cfg.variant, "ckpt": ckpt_path, "touch": touch,
-            "windows": len(data), "episodes": episodes, "draws": draws, **fit}
-
-
-@torch.no_grad()
-def grip_by_noise(ckpt_path, episodes, sigmas=(0.95, 0.8, 0.6, 0.4, 0.2, 0.05), draws=4):
-    """Where a grip change is decided, by noise level: the training loss's forward on every
-    held-out window (as `offline`'s) whose labels close or open the grip (|change| >
-    GRIP_EVENT), every block at one noise level sigma, the future video and touch noised from
-    the truth at that level, as in training. Per sigma and direction, the share of the change
-    that the predicted clean action x0-hat = x_s - sigma v-hat makes at the change (1: all, 0:
-    it repeats the previous grip), the mean over `draws` noise draws. Near sigma = 1 the future
-    frames are noise and the change must come from the context; near 0 the noised truth shows
-    it (the pads lose contact), so a model can read it off the future it is denoising. Training
-    weighs sigma near 1 least (FlowSchedule's weights)."""
-    from tactile_wam import interpolate, predict_x0
-
-    model, task, data = held_out_windows(ckpt_path, episodes)
-    cfg, g = model.cfg, ACTION_NAMES.index("grip")
-    picked = []
-    for lo in range(0, len(data), 256):
-        b = data.batch(range(lo, min(lo + 256, len(data))))
-        a, m = b["action"][..., g], b["action_mask"][..., g]
-        jump = (a[:, 1:] - a[:, :-1]) * (m[:, 1:] & m[:, :-1])
-        has = (jump.abs() > GRIP_EVENT).any(1)
-        picked += (lo + torch.nonzero(has).flatten()).tolist()
-    if not picked:
-        return {"task": task, "variant": cfg.variant, "ckpt": ckpt_path, "windows": 0}
-    import tactile_wam
-
-    seen, spy = [], tactile_wam.weighted_mse
-
-    def capture(pred, target, weight, valid, blocks):
-        if pred.ndim == 3:  # the actions (B, K, D_a); latents are 5-D
-            seen.append(pred)
-        return spy(pred, target, weight, valid, blocks)
-
-    tactile_wam.weighted_mse, out = capture, {}
-    gen = torch.Generator().manual_seed(0)
-    levels = model.schedule.sigmas
-    batches = [data.batch(picked[lo:lo + 64]) for lo in range(0, len(picked), 64)]
-    try:
-        for sigma in sigmas:
-            level = int((levels - sigma).abs().argmin())
-            made, changes, oks = [], [], []
-            for b in batches:
-                a = b["action"]
-                prev, label, ok = a[:, :-1, g], a[:, 1:, g], (b["action_mask"][:, 1:, g]
-                                                             & b["action_mask"][:, :-1, g])
-                share = []
-                for _ in range(draws):
-                    noise = model.draw_noise(len(a), gen)
-                    noise["level"].fill_(level)
-                    seen.clear()
-                    model.loss(b, noise=noise)
-                    s = levels[level]
-                    x0 = predict_x0(interpolate(a, noise["action"], s), seen[0], s)[:, 1:, g]
-                    share.append((x0 - prev) / (label - prev).where(ok, torch.ones_like(prev)))
-                made.append(torch.stack(share).mean(0).flatten())
-                changes.append((label - prev).flatten())
-                oks.append(ok.flatten())
-            out[f"{float(levels[level]):.2f}"] = grip_events(
-                torch.cat(made), torch.cat(changes), torch.cat(oks))
-    finally:
-        tactile_wam.weighted_mse = spy
-    return {"task": task, "variant": cfg.variant, "ckpt": ckpt_path, "windows": len(picked),
-            "episodes": episodes, "draws": draws, "by_sigma": out}
-
-
-GROUP_NAMES = ("video", "tactile history", "future tactile", "action", "state")
-
-
-@torch.no_grad()
-def attention_mass(ckpt_path, episodes, windows=640):
-    """Where the action queries look: per layer, the mean share of their self-attention weight
-    (softmax of the scores plus the mask and bias, over all heads) on each key group, over the
-    first `windows` training-style windows of the held-out demos that `offline` uses."""
-    import attention as attn
-
-    model, task, data = held_out_windows(ckpt_path, episodes)
-    cfg, layout = model.cfg, model.layout
-    queries, shares, attend = layout.group == attn.ACTION, [], attn.attend
-
-    def spy(q, k, v, mask, backend="sdpa"):  # the loss's full-sequence self-attention
-        w = torch.softmax(q @ k.transpose(-1, -2) / q.shape[-1] ** 0.5 + mask, dim=-1)
-        w = w[:, :, queries]  # (B, H, actions, N)
-        shares.append(torch.stack([w[..., layout.group == g].sum(-1).mean()
-                                   for g in range(len(GROUP_NAMES))]))
-        return attend(q, k, v, mask, backend)
-
-    attn.attend, g, n = spy, torch.Generator().manual_seed(0), min(windows, len(data))
-    try:
-        for lo in range(0, n, 64):
-            model.loss(data.batch(range(lo, min(lo + 64, n))), generator=g)
-    finally:
-        attn.attend = attend
-    per_layer = torch.stack(shares).unflatten(0, (-1, cfg.depth)).mean(0)  # (depth, groups)
-    return {"task": task, "variant": cfg.variant, "ckpt": ckpt_path, "windows": n,
-            "layers": [dict(zip(GROUP_NAMES, (round(x, 4) for x in row.tolist())))
-                       for row in per_layer]}
 
 
 # ----------------------------------------------------------------------------- agreement
@@ -841,22 +512,24 @@ def misalignment(tasks, pairs=5000, seed=42, episodes=200, out_dir=RESULTS_DIR):
 
 
 # ----------------------------------------------------------------------------- report
-def paired_bootstrap(a, b, reps=10_000, seed=0):
-    """Success-rate difference a - b with a 95 % interval. a, b: {training seed: (trials,)
-    bool on the same evaluation seeds}; resamples training seeds, then trials, pairing both."""
+def paired_bootstrap(a, b, reps=10_000, seed=0, chunk=500):
+    """Success-rate difference a - b with a 95 % interval, bootstrapped hierarchically: each
+    resample draws training seeds with replacement, then within each drawn seed its trials,
+    trial i of a and of b (the same evaluation seed) drawn together. a, b: {training seed:
+    (trials,) bool}; over the seeds both have (None where they share none)."""
     seeds = sorted(set(a) & set(b))
     if not seeds:
         return None
-    rng = np.random.default_rng(seed)
-    x, y = (np.array([d[s] for s in seeds], dtype=float) for d in (a, b))  # (S, N)
-    diff = x.mean() - y.mean()
-    s_idx = rng.integers(len(seeds), size=(reps, len(seeds)))
-    n_idx = rng.integers(x.shape[1], size=(reps, x.shape[1]))
-    d = x - y  # paired per trial
-    boot = np.array([d[s_idx[r]][:, n_idx[r]].mean() for r in range(reps)])
-    lo, hi = np.percentile(boot, [2.5, 97.5])
-    return {"diff": float(diff), "lo": float(lo), "hi": float(hi), "seeds": len(seeds),
-            "trials": int(x.shape[1])}
+    d = np.array([np.asarray(a[s], float) - np.asarray(b[s], float) for s in seeds])  # (S, N)
+    rng, boot = np.random.default_rng(seed), []
+    for start in range(0, reps, chunk):  # in chunks: the trial draws are (chunk, S, N)
+        n = min(chunk, reps - start)
+        drawn = rng.integers(len(seeds), size=(n, len(seeds), 1))
+        trials = rng.integers(d.shape[1], size=(n, len(seeds), d.shape[1]))
+        boot.append(d[drawn, trials].mean((1, 2)))
+    lo, hi = np.percentile(np.concatenate(boot), [2.5, 97.5])
+    return {"diff": float(d.mean()), "lo": float(lo), "hi": float(hi), "seeds": seeds,
+            "trials": int(d.shape[1])}
 
 
 def agreement_lines(a):
@@ -903,108 +576,139 @@ def load_records(root=RESULTS_DIR):
     return records
 
 
+def left_out(record):
+    """Why the report leaves a record out, or None: it counts only what code with today's
+    losses made (SAME_LOSSES), and no commit names uncommitted code."""
+    commit = record.get("commit")
+    if commit is None:
+        return "names no commit"
+    if commit.endswith("+dirty"):
+        return f"{commit}: uncommitted code"
+    if not commit.startswith(SAME_LOSSES):
+        return f"{commit}: not in SAME_LOSSES"
+    if record["variant"] not in VARIANT_ORDER:
+        return f"{record['variant']}: not a variant today"
+    return None
+
+
+def seed_counts(runs, split, seeds):
+    """A cell, '31 / - / 40 of 100 (71 / 200)': successes at each training seed ('-': not
+    trained yet) of the trials a seed, then the sum over those trained. runs: {seed: record}."""
+    got = {s: runs[s][split] for s in seeds if s in runs}
+    each = " / ".join(str(sum(got[s])) if s in got else "-" for s in seeds)
+    if not got:
+        return each
+    sizes = ", ".join(str(n) for n in sorted({len(x) for x in got.values()}))
+    total = sum(sum(x) for x in got.values()), sum(len(x) for x in got.values())
+    return f"{each} of {sizes} ({total[0]} / {total[1]})"
+
+
+def suite_runs(by, tasks, variant):
+    """{seed: {split: the trials of `tasks` end to end}} at the training seeds where every task
+    has a run of `variant`: the suite's pseudo-records."""
+    have = set.intersection(*(set(by.get((t, variant), {})) for t in tasks))
+    return {s: {split: sum((by[t, variant][s][split] for t in tasks), [])
+                for split in ("eval", "validation")} for s in sorted(have)}
+
+
 def report(root=RESULTS_DIR, out="RESULTS.md"):
-    """RESULTS.md and PNG figures from the finished records; returns the markdown."""
+    """RESULTS.md (and success.png) from the records under root/runs alone; returns the
+    markdown, the same bytes from any clone."""
     import plots
-    from plots import wilson
     from tasks import TASKS
 
     records = load_records(root)
     if not records:
         print(f"no finished runs under {root}/")
         return ""
+    kept = [r for r in records if left_out(r) is None]
+    gone = [f"{r['task']}-{r['variant']}-s{r['seed']} ({left_out(r)})" for r in records
+            if left_out(r)]
     by = {}
-    for r in records:
-        by.setdefault((r["task"], r["variant"]), {})[r["seed"]] = np.array(r["eval"], bool)
-    tasks = list(dict.fromkeys(r["task"] for r in records))
-    variants = [v for v in VARIANT_ORDER if any(v == r["variant"] for r in records)]
-    # The suite sums the needs_touch tasks with the whole ladder (the first tier's variants
-    # that ran); the control task answers another question (does touch cost where the camera
-    # suffices), so it keeps its own rows. A variant outside the ladder (force_only,
-    # bias_only) gets a suite cell only where it ran on all.
-    touch_tasks = [t for t in tasks if TASKS[t].needs_touch]
-    shown = {t: t if t in touch_tasks else f"{t} (control)" for t in tasks}
-    ladder = [v for v in TIERS[0] if v in variants]
-    complete = [t for t in touch_tasks if all((t, v) in by for v in ladder)]
-    lines = ["# Results: the paper's ablations at tiny scale",
-             "",
-             f"Written by `python reproduce.py report` from {len(records)} finished runs under "
-             f"`{root}/`. Success on {len(records[0]['eval'])} evaluation seeds per run (95 % "
-             f"Wilson interval over all trials of a cell); `n` counts training seeds. The suite "
-             f"row sums the tasks that need touch where {', '.join(ladder)} have each "
-             f"finished a run: {', '.join(complete) or 'none yet'}; a control task is left "
-             f"out of it.",
-             "", "| task | " + " | ".join(variants) + " |",
-             "|---|" + "---|" * len(variants)]
-    rows = []
-    for task in tasks + ["suite"]:
-        cells = []
-        for v in variants:
-            if task == "suite":  # over the tasks with the whole ladder (`complete`)
-                if not complete or not all((t, v) in by for t in complete):
-                    cells.append("-")
-                    continue
-                runs = [x for t in complete for x in by[(t, v)].values()]
-            else:
-                runs = list(by.get((task, v), {}).values())
-            if not runs:
-                cells.append("-")
-                continue
-            k, n = int(sum(x.sum() for x in runs)), sum(len(x) for x in runs)
-            lo, hi = wilson(k, n)
-            cells.append(f"{k}/{n} ({100 * k / n:.0f} %, {100 * lo:.0f}-{100 * hi:.0f}; "
-                         f"n={len(runs)})")
-            rows.append({"label": f"{task} {v}", "successes": k, "trials": n, "group": v})
-        lines.append(f"| {'**suite**' if task == 'suite' else shown[task]} | " + " | ".join(cells)
-                     + " |")
-    lines += ["", "Paired differences of success rate (bootstrap over training seeds and "
-              "evaluation seeds, 10,000 resamples; a task enters only where both variants "
-              "finished the same training seeds):", "",
-              "| difference | task | diff | 95 % interval | seeds x trials |",
-              "|---|---|---|---|---|"]
-    def difference(a, b, label, res):
-        if res:
-            lines.append(f"| {a} - {b} | {label} | {100 * res['diff']:+.1f} pp | "
-                         f"{100 * res['lo']:+.1f} to {100 * res['hi']:+.1f} | "
-                         f"{res['seeds']} x {res['trials']} |")
+    for r in kept:
+        by.setdefault((r["task"], r["variant"]), {})[r["seed"]] = r
+    seeds = sorted(set(SEEDS) | {r["seed"] for r in kept})
+    touch_tasks = [t for t in LADDER if TASKS[t].needs_touch]
+    outside = [t for t in TASKS if t not in LADDER]
+    shown = {t: t if TASKS[t].needs_touch else f"{t} (control)" for t in TASKS}
+    variants = [v for v in VARIANT_ORDER if any(v in LADDER[t] or (t, v) in by for t in LADDER)]
+    suite = {v: suite_runs(by, touch_tasks, v) for v in variants
+             if all(v in LADDER[t] for t in touch_tasks)}
 
+    def table(split):
+        lines = ["| task | " + " | ".join(variants) + " |", "|---|" + "---|" * len(variants)]
+        for t in LADDER:
+            cells = [seed_counts(by.get((t, v), {}), split, seeds)
+                     if v in LADDER[t] or (t, v) in by else "" for v in variants]
+            lines.append(f"| {shown[t]} | " + " | ".join(cells) + " |")
+        cells = [seed_counts(suite[v], split, seeds) if v in suite else "" for v in variants]
+        return lines + ["| **suite** | " + " | ".join(cells) + " |"]
+
+    per_seed = " / ".join(map(str, seeds))
+    lines = ["# Results: the paper's ablations at tiny scale", "",
+             f"Written by `python reproduce.py report` from the run records under `{root}/runs/` "
+             f"made by code whose losses equal today's (SAME_LOSSES: {', '.join(SAME_LOSSES)}): "
+             f"{len(kept)} of {len(records)} records.", "",
+             f"Left out ({len(gone)}): {', '.join(gone) or 'none'}.", "",
+             f"Each cell: successes at training seeds {per_seed} ('-': not trained yet) of the "
+             f"trials a seed, then (successes / trials) over the seeds trained. The suite row "
+             f"sums the tasks that need touch ({', '.join(touch_tasks)}) at the training seeds "
+             f"where each of them has a run of the variant; the control task, which the camera "
+             f"alone can solve, is left out of it.", "",
+             "## Evaluation seeds", ""] + table("eval")
+    lines += ["", "## Validation seeds", "",
+              "The recipe was chosen on these seeds, so they are no test of it.", ""]
+    lines += table("validation")
+    lines += ["", "## Paired differences", "",
+              "Success rate of the first variant minus the second's on the evaluation seeds, in "
+              "points, over the training seeds both have; 95 % interval of a hierarchical "
+              "bootstrap (10,000 resamples of the training seeds, then of the trials within "
+              "each, the two variants' trials paired by evaluation seed).", "",
+              "| difference | task | training seeds | trials a seed | mean | 95 % interval |",
+              "|---|---|---|---|---|---|"]
     for a, b in PAIRS:
-        paired = {t: set(by.get((t, a), {})) & set(by.get((t, b), {})) for t in tasks}
-        for task in tasks:
-            difference(a, b, shown[task],
-                       paired_bootstrap(by.get((task, a), {}), by.get((task, b), {})))
-        # The suite pairs training seeds across the tasks that need touch: every task at the
-        # seeds all share, and, where some task has fewer seeds, also those that have all.
-        common = [t for t in touch_tasks if paired[t]]
-        every = set().union(*(paired[t] for t in touch_tasks))
-        for group in dict.fromkeys((tuple(common), tuple(t for t in common
-                                                         if paired[t] == every))):
-            if len(group) < 2:
+        cells = [(shown[t], by.get((t, a), {}), by.get((t, b), {})) for t in LADDER]
+        for label, x, y in cells + [("suite", suite.get(a, {}), suite.get(b, {}))]:
+            d = paired_bootstrap({s: r["eval"] for s, r in x.items()},
+                                 {s: r["eval"] for s, r in y.items()})
+            if d:
+                lines.append(f"| {a} - {b} | {label} | {', '.join(map(str, d['seeds']))} | "
+                             f"{d['trials']} | {100 * d['diff']:+.1f} | {100 * d['lo']:+.1f} "
+                             f"to {100 * d['hi']:+.1f} |")
+    lines += ["", f"## Outside the ladder: {', '.join(outside)}", "",
+              f"{' and '.join(outside)} join the ladder only where a model scores above "
+              f"{100 * JOIN_SHARE:.0f} % on validation at seed {JOIN_SEED}. Their successes "
+              f"there:", "",
+              "| task | variant | validation | evaluation | above the bar |",
+              "|---|---|---|---|---|"]
+    for t in outside:
+        for v in TIERS[0]:
+            r = by.get((t, v), {}).get(JOIN_SEED)
+            if r is None:
+                lines.append(f"| {t} | {v} | - | - | - |")
                 continue
-            seeds = set.intersection(*(paired[t] for t in group))
-            res = paired_bootstrap(
-                {s: np.concatenate([by[(t, a)][s] for t in group]) for s in seeds},
-                {s: np.concatenate([by[(t, b)][s] for t in group]) for s in seeds})
-            label = "suite" if group == tuple(common) else f"suite: {', '.join(group)}"
-            difference(a, b, label, res)
-    lines += ["", "Touch reliance: mean L2 change of the action chunk when the tactile stream, "
-              "the camera stream or the sampling noise is swapped (same step, two held-out "
-              "episodes); averaged over training seeds.", "",
+            ok, n = sum(r["validation"]), len(r["validation"])
+            lines.append(f"| {t} | {v} | {ok} of {n} | {sum(r['eval'])} of {len(r['eval'])} | "
+                         f"{'yes' if ok > JOIN_SHARE * n else 'no'} |")
+    lines += ["", "## Touch reliance", "",
+              "Mean L2 change of the action chunk when the tactile stream, the camera stream or "
+              "the sampling noise is swapped (same step, two held-out episodes); averaged over "
+              "training seeds.", "",
               "| task | variant | touch | camera | noise | touch / camera | touch / noise |",
               "|---|---|---|---|---|---|---|"]
-    for task in tasks:
-        for v in variants:
-            rel = [r["reliance"] for r in records if (r["task"], r["variant"]) == (task, v)]
+    for t in [*LADDER, *outside]:
+        for v in VARIANT_ORDER:
+            rel = [r["reliance"] for r in by.get((t, v), {}).values()]
             if rel:
                 m = {k: np.mean([x[k] for x in rel]) for k in ("touch", "camera", "noise")}
-                lines.append(f"| {shown[task]} | {v} | {m['touch']:.3f} | {m['camera']:.3f} | "
+                lines.append(f"| {shown[t]} | {v} | {m['touch']:.3f} | {m['camera']:.3f} | "
                              f"{m['noise']:.3f} | {m['touch'] / max(m['camera'], 1e-9):.2f} | "
                              f"{m['touch'] / max(m['noise'], 1e-9):.2f} |")
     for name in sorted(os.listdir(root)):
         if name.startswith("agreement-"):
             with open(os.path.join(root, name)) as f:
                 lines += agreement_lines(json.load(f))
-    ablations = load_touch_ablations(root)
+    ablations = load_touch_ablations(root, keep=lambda r: left_out(r) is None)
     if ablations:
         lines += ["", "Closed-loop touch ablations (`reproduce.py touch-ablation`): each touch "
                   "run evaluated again on its evaluation seeds, shown as touch the episode's "
@@ -1014,81 +718,77 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
     if os.path.exists(os.path.join(root, "misalignment.json")):
         with open(os.path.join(root, "misalignment.json")) as f:
             lines += misalignment_lines(json.load(f))
-    lines += ["", "Runs: successes on the evaluation seeds and on the validation seeds (for "
-              "choices only), and the commit of the code that made the record ('+dirty': with "
-              "uncommitted changes; '-': a record from before records named one).", "",
-              "| task | variant | seed | evaluation | validation | commit |",
-              "|---|---|---|---|---|---|"]
-    lines += [f"| {shown[r['task']]} | {r['variant']} | {r['seed']} | "
-              f"{sum(r['eval'])}/{len(r['eval'])} | "
-              f"{sum(r['validation'])}/{len(r['validation'])} | {r.get('commit', '-')} |"
-              for r in records] + [""]
-    fig = os.path.join(root, "success.png")
-    plots.results_bars(rows, fig, "success on evaluation seeds (95 % Wilson)")
-    rel = os.path.relpath(fig, os.path.dirname(out) or ".")
-    lines += [f"![success per task and variant]({rel})", ""]
-    text = "\n".join(lines)
+    bars = [{"label": f"{t} {v}", "successes": sum(sum(r["eval"]) for r in by[t, v].values()),
+             "trials": sum(len(r["eval"]) for r in by[t, v].values()), "group": v}
+            for t in [*LADDER, *outside] for v in VARIANT_ORDER if (t, v) in by]
+    if bars:
+        fig = os.path.join(root, "success.png")
+        plots.results_bars(bars, fig, "evaluation seeds, training seeds pooled")
+        link = os.path.relpath(fig, os.path.dirname(out) or ".")
+        lines += ["", f"![success per task and variant]({link})", "",
+                  "The figure pools each cell's training seeds: its 95 % Wilson intervals cover "
+                  "the evaluation trials only, not the spread over training seeds."]
+    text = "\n".join(lines + [""])
     with open(out, "w") as f:
         f.write(text)
-    print(f"wrote {out} and {fig}")
+    print(f"wrote {out}")
     return text
 
 
 def options(argv=None):
-    """The parsed command line, with the CI mode's and a schedule under test's settings."""
+    """The parsed command line, with the CI mode's and a schedule under test's settings. A bad
+    value is refused here (cli.py) with argparse's usage and exit status 2, before any work."""
+    from tasks import TASKS
+
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("command", nargs="?", default="sweep",
                    choices=("sweep", "report", "reliance", "misalignment", "agreement",
-                            "endings", "offline", "attention", "grip-by-noise", "by-hidden",
-                            "touch-ablation", "proxy-floor"))
-    p.add_argument("--tasks", help="comma-separated (default: every needs_touch task, then the "
-                   "control task)")
-    p.add_argument("--variants", default=",".join(VARIANT_ORDER),
+                            "touch-ablation"))
+    p.add_argument("--tasks", type=cli.comma_list(cli.one_of(TASKS, "task"), "task"),
+                   help="comma-separated (default: the ladder's, LADDER)")
+    p.add_argument("--variants", type=cli.comma_list(cli.one_of(VARIANT_ORDER, "variant"),
+                                                     "variant"), default=list(VARIANT_ORDER),
                    help="no_videoclean comes last of all (the issue's 'if the budget allows')")
-    p.add_argument("--seeds", type=lambda s: [int(x) for x in s.split(",")], default=SEEDS)
-    p.add_argument("--workers", type=int, default=2, help="runs side by side, a thread each")
-    p.add_argument("--budget-min", type=float, default=120,
+    p.add_argument("--seeds", type=cli.comma_list(cli.nonnegative_int, "seed"),
+                   default=list(SEEDS), help="training seeds, comma-separated")
+    p.add_argument("--workers", type=cli.positive_int, default=2,
+                   help="runs side by side, a thread each")
+    p.add_argument("--budget-min", type=cli.number(float, 0), default=120,
                    help="start no run after this many minutes (0: no limit); the whole plan "
                         "takes about 20 hours of this machine, so a session sweeps a part")
-    p.add_argument("--trials", type=int, default=EVAL_TRIALS)
-    p.add_argument("--val-trials", type=int, default=VAL_TRIALS)
-    p.add_argument("--pairs", type=int, default=RELIANCE_PAIRS, help="reliance: episode pairs")
-    p.add_argument("--frame-pairs", type=int, default=5000, help="misalignment: frame pairs")
-    p.add_argument("--windows", type=int, default=60, help="agreement: held-out windows")
+    p.add_argument("--trials", type=cli.positive_int, default=EVAL_TRIALS)
+    p.add_argument("--val-trials", type=cli.positive_int, default=VAL_TRIALS)
+    p.add_argument("--pairs", type=cli.positive_int, default=RELIANCE_PAIRS,
+                   help="reliance: episode pairs")
+    p.add_argument("--frame-pairs", type=cli.positive_int, default=5000,
+                   help="misalignment: frame pairs")
+    p.add_argument("--windows", type=cli.positive_int, default=60,
+                   help="agreement: held-out windows")
     p.add_argument("--results", default=RESULTS_DIR)
     p.add_argument("--report-to", default="RESULTS.md")
     p.add_argument("--small", action="store_true", help="a task, two variants, a few steps")
-    p.add_argument("--ckpt", help="reliance, endings, offline, attention, proxy-floor: the "
-                   "checkpoint")
-    p.add_argument("--out", help="reliance, endings, offline, attention, proxy-floor, "
-                   "by-hidden: the JSON to write")
-    p.add_argument("--episodes", type=int, default=30,
-                   help="offline, attention, proxy-floor: held-out demos")
-    p.add_argument("--touch", choices=("observed", "rest", "future-truth", "future-held"),
-                   default="observed", help="offline: the observed touch, or an intervention")
-    p.add_argument("--ablations", default=",".join(TOUCH_ABLATIONS),
-                   type=ablation_list,
+    p.add_argument("--ckpt", type=cli.existing_path, help="reliance: the checkpoint")
+    p.add_argument("--out", help="reliance, touch-ablation: the file to write")
+    p.add_argument("--ablations", default=",".join(TOUCH_ABLATIONS), type=ablation_list,
                    help="touch-ablation: which of " + ", ".join(TOUCH_ABLATIONS) + " to run")
-    p.add_argument("--steps", type=int, help="train this many steps, not the preset's 6000: a "
-                   "recipe under test, with its own runs/rep-*-steps<n> and results/steps-<n>/")
+    p.add_argument("--steps", type=cli.positive_int, help="train this many steps, not the "
+                   "preset's 6000: a schedule under test, with its own runs/rep-*-steps<n> and "
+                   "results/steps-<n>/")
     opts = p.parse_args(argv)
     if opts.small and opts.steps:  # --small brings its own 3 steps and folders
         p.error("--small excludes --steps: --small trains 3 steps into runs/rep-*-small")
+    if opts.command == "reliance" and not (opts.ckpt and opts.out):
+        p.error("reliance needs --ckpt and --out")
     opts.train_args, opts.demo_episodes, opts.suffix = [], 200, ""
-    names, folders = [], []  # kept apart: the preset's records never mix with another recipe's
-    if opts.steps:
-        opts.train_args += ["--steps", str(opts.steps)]
-        names += [f"steps{opts.steps}"]
-        folders += [f"steps-{opts.steps}"]
-    if names:
-        opts.suffix = "-" + "-".join(names)
+    if opts.steps:  # kept apart: the preset's records never mix with another schedule's
+        opts.train_args, opts.suffix = ["--steps", str(opts.steps)], f"-steps{opts.steps}"
         if opts.results == RESULTS_DIR:
-            opts.results = os.path.join(RESULTS_DIR, "-".join(folders))
+            opts.results = os.path.join(RESULTS_DIR, f"steps-{opts.steps}")
         if opts.report_to == "RESULTS.md":
             opts.report_to = os.path.join(opts.results, "RESULTS.md")
     if opts.small:
-        opts.tasks = opts.tasks or "peg"
-        opts.variants, opts.seeds, opts.workers = "rgb,full", [42], 1
+        opts.tasks = opts.tasks or ["peg"]
+        opts.variants, opts.seeds, opts.workers = ["rgb", "full"], [42], 1
         opts.trials, opts.val_trials, opts.pairs = 2, 1, 1
         opts.windows, opts.frame_pairs, opts.demo_episodes = 3, 40, 4
         opts.train_args = ["--steps", "3", "--episodes", "4", "--vae-steps", "2",
@@ -1104,41 +804,6 @@ def main(argv=None):
         with open(opts.out, "w") as f:
             json.dump(res, f)
         print(res)
-    elif opts.command == "endings":
-        rows = endings(opts.ckpt, opts.val_trials)
-        for r in rows:
-            print(" ".join(f"{k} {v}" for k, v in r.items()))
-        if opts.out:
-            with open(opts.out, "w") as f:
-                json.dump(rows, f, indent=1)
-    elif opts.command in ("offline", "attention", "grip-by-noise", "proxy-floor"):
-        res = (offline(opts.ckpt, opts.episodes, touch=opts.touch) if opts.command == "offline"
-               else attention_mass(opts.ckpt, opts.episodes) if opts.command == "attention"
-               else proxy_floor(opts.ckpt, opts.episodes) if opts.command == "proxy-floor"
-               else grip_by_noise(opts.ckpt, opts.episodes))
-        if opts.out:
-            os.makedirs(os.path.dirname(opts.out) or ".", exist_ok=True)
-            with open(opts.out, "w") as f:
-                json.dump(res, f, indent=1)
-        print(json.dumps(res))
-    elif opts.command == "by-hidden":
-        res = {task: by_hidden(task, opts.results, opts.trials)
-               for task in (opts.tasks or "peg").split(",")}
-        for task, variables in res.items():
-            for name, v in variables.items():
-                print(f"{task}: evaluation successes by {name}, of " +
-                      " / ".join(map(str, v["trials"])) + " trials: " + " / ".join(v["bins"]))
-                rows, seeds = dict(v["runs"]), {}
-                for run_, counts in v["runs"].items():
-                    seeds.setdefault(re.sub(r"-s\d+", "", run_), []).append(counts)
-                rows |= {f"{k} (all seeds)": np.sum(c, 0).tolist() for k, c in seeds.items()
-                         if len(c) > 1}
-                for run_, counts in rows.items():
-                    print(f"  {run_:24s} " + " ".join(f"{c:3d}" for c in counts) +
-                          f"  = {sum(counts)}")
-        if opts.out:
-            with open(opts.out, "w") as f:
-                json.dump(res, f, indent=1)
     elif opts.command == "touch-ablation":
         res = touch_ablation(opts)
         text = "\n".join(touch_ablation_lines(res))
@@ -1149,15 +814,14 @@ def main(argv=None):
     elif opts.command == "misalignment":
         from tasks import TASKS
 
-        tasks = opts.tasks.split(",") if opts.tasks else list(TASKS)
-        res = misalignment(tasks, opts.frame_pairs)
+        res = misalignment(opts.tasks or list(TASKS), opts.frame_pairs)
         os.makedirs(opts.results, exist_ok=True)
         with open(os.path.join(opts.results, "misalignment.json"), "w") as f:
             json.dump(res, f, indent=1)
         print(json.dumps(res, indent=1))
     elif opts.command == "agreement":
         os.makedirs(opts.results, exist_ok=True)
-        for task in (opts.tasks or "peg").split(","):
+        for task in opts.tasks or ["peg"]:
             for seed in opts.seeds:
                 res = agreement(task, seed, opts.windows, suffix=opts.suffix)
                 with open(os.path.join(opts.results, f"agreement-{task}-s{seed}.json"), "w") as f:
