@@ -2091,18 +2091,25 @@ def test_the_blind_policy_is_the_expert_with_the_nominal_grasp():
             for policy in ("expert", "blind")] == [[True], [False]]
 
 
-def test_paired_bootstrap_is_paired_and_exact_on_its_point_estimate():
+def test_paired_bootstrap_resamples_training_seeds_then_their_trials():
     import reproduce
 
     rng = np.random.default_rng(0)
     a = {s: rng.random(50) < 0.6 for s in (1, 2, 3)}
-    assert reproduce.paired_bootstrap(a, a) == {"diff": 0.0, "lo": 0.0, "hi": 0.0, "seeds": 3,
-                                                "trials": 50}  # paired: no spread at all
-    b = {s: v & (rng.random(50) < 0.5) for s, v in a.items()}  # b succeeds only where a does
-    res = reproduce.paired_bootstrap(a, b, reps=2000)
-    diff = np.mean([a[s].mean() - b[s].mean() for s in a])
-    assert res["diff"] == pytest.approx(diff) and 0 < res["lo"] <= diff <= res["hi"]
-    assert reproduce.paired_bootstrap(a, {7: b[1]}) is None  # no common training seed
+    assert reproduce.paired_bootstrap(a, a) == {"diff": 0.0, "lo": 0.0, "hi": 0.0,
+                                                "seeds": [1, 2, 3], "trials": 50}  # paired
+    wins, losses = {s: np.ones(50, bool) for s in a}, {s: np.zeros(50, bool) for s in a}
+    res = reproduce.paired_bootstrap(wins, losses)
+    assert (res["diff"], res["lo"], res["hi"]) == (1.0, 1.0, 1.0)  # +100 points, no spread
+    # Seed 1 wins every trial, seed 2 ties every one: no spread within a seed, so all of the
+    # interval comes from drawing the seeds: both 2 (a quarter of draws), 1 and 2, or both 1.
+    res = reproduce.paired_bootstrap({1: wins[1], 2: wins[2]}, {1: losses[1], 2: wins[2]})
+    assert (res["diff"], res["lo"], res["hi"]) == (0.5, 0.0, 1.0)
+    half = {1: np.arange(50) % 2 == 0}  # one seed: the interval comes from its trials
+    res = reproduce.paired_bootstrap(half, {1: losses[1]})
+    assert res["lo"] < res["diff"] == 0.5 < res["hi"]
+    assert reproduce.paired_bootstrap(half, {1: losses[1]}) == res  # a fixed bootstrap seed
+    assert reproduce.paired_bootstrap(a, {7: a[1]}) is None  # no common training seed
 
 
 def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
@@ -2118,9 +2125,16 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
         assert set(r["reliance"]) == {"touch", "camera", "noise", "samples"}
     assert records["rgb"]["reliance"]["touch"] == 0.0  # rgb has no touch to swap
     assert records["full"]["reliance"]["noise"] > 0
+    assert records["full"]["commit"] == reproduce.code_commit()
     text = (workdir / "RESULTS.md").read_text()
-    assert "| full - rgb | peg |" in text and "| **suite** |" in text
-    assert "| **suite** | -" not in text  # peg has the whole (two-variant) ladder
+    assert "Left out (2): peg-full-s42 (" in text  # this commit is none of SAME_LOSSES
+    for r in records.values():  # stand in for records of a commit that counts
+        with open(reproduce.record_path("peg", r["variant"], 42, "res"), "w") as f:
+            json.dump(r | {"commit": reproduce.SAME_LOSSES[-1]}, f)
+    text = reproduce.report("res", "RESULTS.md")
+    k = sum(records["full"]["eval"])
+    assert f"| peg | - / - / - | - / - / - | - / - / - | {k} / - / - of 2 ({k} / 2) |" in text
+    assert "| full - rgb | peg | 42 | 2 |" in text and "Left out (0): none." in text
     assert "VideoClean agreement on `peg`" in text and "| full | rgb |" in text
     assert "Pixel-contact misalignment: 40 consecutive frame pairs" in text
     _png(workdir / "res" / "success.png")
@@ -2136,21 +2150,16 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
             done = json.load(f)
         assert done["touch"] == touch and done["trials"] == 2
     (row,) = [x for x in (workdir / "ablation.md").read_text().splitlines() if "| peg |" in x]
-    k = sum(records["full"]["eval"])
     assert row.startswith(f"| peg | full | 42 | {k} of 2 | ")
     stamp = os.path.getmtime(reproduce.ablation_path("peg", "full", 42, "rest", "res"))
     assert reproduce.main(["touch-ablation", *args]) == 0
     assert os.path.getmtime(reproduce.ablation_path("peg", "full", 42, "rest", "res")) == stamp
     assert row in reproduce.report("res", "RESULTS.md").splitlines()  # the report has them too
 
-    # The diagnostics on the small run's checkpoint: how trials end, the latent certificate.
+    # The latent certificate on the small run's checkpoint.
     import bench
-    from eval import VALIDATION_SEED_BASE
 
     ckpt = "runs/rep-peg-full-s42-small/ckpt.pt"
-    (row,) = reproduce.endings(ckpt, 1)
-    assert row["seed"] == VALIDATION_SEED_BASE and {"offset", "tilt", "peak_force_n"} <= set(row)
-    assert len(row["tcp"]) == len(row["obj"]) == 3 and 1 <= row["steps"] <= 200
     feats, *_ = bench.blind_rollouts("peg", 2, max_steps=2)
     env = tasks.make("peg")
     latents = bench.latent_features(feats, ckpt, env)
@@ -2161,96 +2170,80 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
     z, _ = model.encode(frame.permute(2, 0, 1)[None, None], model.cfg.tactile_size)
     assert latents["touch latent"].shape == (3, 2, z.numel())
     np.testing.assert_allclose(latents["touch latent"][0, 1], z.flatten(), rtol=1e-5, atol=1e-6)
-    fit = reproduce.offline(ckpt, episodes=2, draws=1)  # every window of 2 held-out demos
-    import train
 
-    held_out = train.demos("peg", 2, reproduce.OFFLINE_SEED, model.cfg.image_size)
-    assert fit["windows"] == sum(len(ep["action"]) for ep in held_out)
-    assert fit["r2"] and set(fit["r2"]) <= set(reproduce.ACTION_NAMES)
-    assert all(r <= 1 for r in fit["r2"].values())
-    for touch in ("rest", "future-truth", "future-held"):  # interventions move the actions
-        moved = reproduce.offline(ckpt, episodes=2, draws=1, touch=touch)
-        assert moved["windows"] == fit["windows"] and moved["r2"] != fit["r2"], touch
-    looks = reproduce.attention_mass(ckpt, episodes=2, windows=8)["layers"]
-    assert len(looks) == model.cfg.depth  # each layer's shares are a whole softmax row's
-    # Each share is rounded to 4 decimals: their sum is 1 within half a unit of each rounding.
-    assert all(abs(sum(row.values()) - 1) <= len(row) * 0.5e-4 + 1e-6 and row["state"] > 0
-               for row in looks)
+
+def _record(root, task, variant, seed, ok, validation, commit="d446dc6"):
+    """A run record of reproduce.py's format, as far as the report reads it."""
+    import reproduce
+
+    os.makedirs(os.path.join(root, "runs"), exist_ok=True)
+    with open(reproduce.record_path(task, variant, seed, root), "w") as f:
+        json.dump({"task": task, "variant": variant, "seed": seed, "commit": commit,
+                   "eval": [bool(x) for x in ok], "validation": [bool(x) for x in validation],
+                   "reliance": {"touch": 0.0, "camera": 1.0, "noise": 1.0}}, f)
 
 
 def test_report_keeps_the_control_task_out_of_the_suite(workdir):
-    """The suite total answers 'does touch help where it is needed'; the control task (pick)
-    gets its own rows, marked, and changes none of the suite's figures."""
+    """The suite answers 'does touch help where it is needed': per training seed it sums the
+    ladder's tasks that need touch; the control task (pick) keeps its own rows, marked."""
     import reproduce
 
-    os.makedirs("res/runs")
     rng = np.random.default_rng(0)
-    for task in ("peg", "sort", "pick"):
+    touch = [t for t in reproduce.LADDER if tasks.TASKS[t].needs_touch]
+    for task in [*touch, "pick"]:
         for variant in ("rgb", "full"):
             for seed in (42, 43):
-                record = {"task": task, "variant": variant, "seed": seed,
-                          "eval": (rng.random(20) < 0.5).tolist(), "validation": [True],
-                          "reliance": {"touch": 0.0, "camera": 1.0, "noise": 1.0}}
-                with open(reproduce.record_path(task, variant, seed, root="res"), "w") as f:
-                    json.dump(record, f)
+                _record("res", task, variant, seed, rng.random(20) < 0.5, [True])
     text = reproduce.report("res", "RESULTS.md")
-    touch = [r for r in reproduce.load_records("res") if r["task"] != "pick"]
-    k = {v: sum(sum(r["eval"]) for r in touch if r["variant"] == v) for v in ("rgb", "full")}
-    assert f"| **suite** | {k['rgb']}/80 " in text and f"| {k['full']}/80 " in text
-    assert "| pick (control) | " in text and "| full - rgb | pick (control) |" in text
-    (suite,) = [line for line in text.splitlines() if line.startswith("| full - rgb | suite")]
-    assert suite.endswith("| 2 x 40 |")  # peg's and sort's 20 trials a seed, not pick's too
+    records = [r for r in reproduce.load_records("res") if r["task"] != "pick"]
+    suite = next(line for line in text.splitlines() if line.startswith("| **suite** |"))
+    for v in ("rgb", "full"):
+        k = [sum(sum(r["eval"]) for r in records if (r["variant"], r["seed"]) == (v, s))
+             for s in (42, 43)]
+        assert f"| {k[0]} / {k[1]} / - of 80 ({sum(k)} / 160) |" in suite
+    assert "| pick (control) | " in text and "| full - rgb | pick (control) | 42, 43 | 20 |" in text
+    assert "| full - rgb | suite | 42, 43 | 80 |" in text  # the four tasks' trials, not pick's
 
 
-def test_by_hidden_splits_each_run_by_the_hidden_values_of_its_seeds(workdir, monkeypatch):
-    """Successes per bin of |offset| and |tilt| on the evaluation seeds: each bin counts the
-    trials whose hidden value falls in it, with the expert and its touch-blind twin run on the
-    same seeds as reference rows (stood in for here: their episodes take a minute)."""
-    import eval as evaluation
+def test_report_is_the_same_bytes_from_any_clone_and_counts_only_same_losses(workdir,
+                                                                            monkeypatch):
+    """Two copies of a results folder (two clones) write byte-identical reports. A cell shows
+    each training seed's successes ('-': not trained), then their sum; a record of code whose
+    losses differ from today's, or of uncommitted code, is left out and named."""
+    import shutil
+
     import reproduce
 
-    asked = []
-    def fake_trials(task, policy, trials, dim):
-        asked.append((task, policy, trials))
-        return [{"success": policy == "expert" or i == 0} for i in range(trials)]
-    monkeypatch.setattr(evaluation, "run_trials", fake_trials)
-    os.makedirs("res/runs")
-    ok = np.array([True, False, True, True, False, True])
-    with open(reproduce.record_path("peg", "full", 42, root="res"), "w") as f:
-        json.dump({"task": "peg", "variant": "full", "seed": 42, "eval": ok.tolist()}, f)
-    frozen = ok & np.array([True, True, False, True, True, True])
-    os.makedirs("res/touch-ablation")
-    for touch, got in (("frozen", frozen), ("swapped", ~ok)):
-        with open(reproduce.ablation_path("peg", "full", 42, touch, "res"), "w") as f:
-            json.dump({"results": [{"success": bool(x)} for x in got]}, f)
-    res = reproduce.by_hidden("peg", "res", trials=6, bins=2)
-    env = tasks.make("peg")
-    offsets = []
-    for i in range(6):
-        env.reset(seed=evaluation.EVAL_SEED_BASE + i)
-        offsets.append(abs(env.hidden()["offset"]))
-    small = np.array(offsets) <= np.median(offsets)
-    assert asked == [("peg", "expert", 6), ("peg", "blind", 6)]
-    assert set(res) == {"offset", "tilt", "offset shown - true", "tilt shown - true"}
-    assert res["offset"]["trials"] == [3, 3]
-    runs = res["offset"]["runs"]
-    assert runs["full-s42"] == [ok[small].sum(), ok[~small].sum()]
-    assert runs["full-s42 frozen"] == [frozen[small].sum(), frozen[~small].sum()]
-    true, shown = [], []  # the true grasps and the ones the swapped trials were shown
-    for i in range(6):
-        env.reset(seed=evaluation.EVAL_SEED_BASE + i)
-        true.append(env.hidden()["offset"])
-        env.reset(seed=evaluation.EVAL_SEED_BASE + evaluation.SWAP_SEED_SHIFT + i)
-        shown.append(env.hidden()["offset"])
-    wrong = np.abs(np.array(shown) - true)
-    near = wrong <= np.median(wrong)
-    mismatch = res["offset shown - true"]
-    assert mismatch["trials"] == [3, 3]
-    assert set(mismatch["runs"]) == {"full-s42", "full-s42 swapped"}
-    assert mismatch["runs"]["full-s42 swapped"] == [(~ok)[near].sum(), (~ok)[~near].sum()]
-    assert mismatch["runs"]["full-s42"] == [ok[near].sum(), ok[~near].sum()]
-    assert runs["expert"] == [3, 3] and runs["blind"] == [int(small[0]), int(not small[0])]
-    assert sum(res["tilt"]["runs"]["full-s42"]) == ok.sum()
+    ok = lambda *wins: [i in wins for i in range(4)]
+    _record("a/results", "peg", "rgb", 42, ok(0), ok(0, 1))
+    _record("a/results", "peg", "rgb", 44, ok(0, 1, 2), ok())
+    _record("a/results", "peg", "full", 42, ok(0, 1, 2, 3), ok(1))
+    _record("a/results", "peg", "full", 44, ok(1, 2), ok(0, 1, 2))
+    _record("a/results", "peg", "full", 43, ok(0), ok(), commit="50adc71")  # other losses
+    _record("a/results", "lift", "rgb", 43, ok(0), ok(), commit="d446dc6+dirty")
+    _record("a/results", "usb", "rgb", 42, ok(), np.arange(50) < 2)
+    _record("a/results", "usb", "full", 42, ok(1), np.arange(50) < 3)
+    shutil.copytree("a", "b")
+    texts = []
+    for clone in ("a", "b"):
+        monkeypatch.chdir(workdir / clone)
+        reproduce.report("results", "RESULTS.md")
+        texts.append((workdir / clone / "RESULTS.md").read_bytes())
+    assert texts[0] == texts[1]
+    lines = texts[0].decode().splitlines()
+    assert ("Left out (2): lift-rgb-s43 (d446dc6+dirty: uncommitted code), peg-full-s43 "
+            "(50adc71: not in SAME_LOSSES).") in lines
+    evaluation, validation = [line for line in lines if line.startswith("| peg |")][:2]
+    assert evaluation.startswith("| peg | 1 / - / 3 of 4 (4 / 8) | - / - / - | - / - / - | "
+                                 "4 / - / 2 of 4 (6 / 8) |")
+    assert validation.startswith("| peg | 2 / - / 0 of 4 (2 / 8) | - / - / - | - / - / - | "
+                                 "1 / - / 3 of 4 (4 / 8) |")
+    assert all(line.startswith("| lift | - / - / - |") for line in lines if "| lift |" in line)
+    # Paired trial by trial: (0 + 1 + 1 + 1) + (-1 + 0 + 0 + 0) = 2 of 8: +25 points.
+    assert any(line.startswith("| full - rgb | peg | 42, 44 | 4 | +25.0 | ") for line in lines)
+    assert "| usb | rgb | 2 of 50 | 0 of 4 | no |" in lines  # 4 % of 50
+    assert "| usb | full | 3 of 50 | 1 of 4 | yes |" in lines  # 6 %
+    assert "| power | full | - | - | - |" in lines
 
 
 def test_touch_ablation_runs_only_rest_where_episodes_start_without_contact(workdir,
@@ -2326,8 +2319,7 @@ def test_touch_ablations_of_a_retrain_pair_with_its_tracked_evaluation(workdir, 
         reproduce.load_touch_ablations("res", 3)
 
 
-@pytest.mark.parametrize("steps", [[], ["--steps", "12000"]])
-def test_report_from_the_tracked_records_alone_is_the_committed_one(workdir, steps):
+def test_report_from_the_tracked_records_alone_is_the_committed_one(workdir):
     """Every figure of a RESULTS.md comes from the records under results/: a copy of them alone
     (no runs/, as in a fresh clone) writes the committed report again, byte for byte."""
     import shutil
@@ -2337,9 +2329,8 @@ def test_report_from_the_tracked_records_alone_is_the_committed_one(workdir, ste
     here = os.path.dirname(os.path.abspath(__file__))
     shutil.copytree(os.path.join(here, "results"), "results",
                     ignore=shutil.ignore_patterns("*.png"))
-    opts = reproduce.options(["report", *steps])
-    with open(os.path.join(here, opts.report_to)) as f:
-        assert reproduce.report(opts.results, opts.report_to) == f.read()
+    with open(os.path.join(here, "RESULTS.md")) as f:
+        assert reproduce.report("results", "RESULTS.md") == f.read()
 
 
 def test_agreement_is_rewritten_when_the_ladder_grows(workdir, monkeypatch):
@@ -2364,7 +2355,7 @@ def test_agreement_is_rewritten_when_the_ladder_grows(workdir, monkeypatch):
     opts = reproduce.options(["--seeds", "42", "--variants", "naive,videoclean", "--results",
                               "res", "--windows", "3"])
     reproduce.diagnostics(["peg"], opts)
-    assert calls == [("rgb", "full", "naive", "videoclean")]
+    assert calls == [("rgb", "naive", "videoclean", "full")]
     with open("res/agreement-peg-s42.json") as f:
         assert reproduce.agreement_models(json.load(f)) == {"rgb", "full", "naive", "videoclean"}
     reproduce.diagnostics(["peg"], opts)
@@ -2384,29 +2375,51 @@ def test_reproduce_keeps_another_schedule_apart():
     assert longer.report_to == os.path.join("results", "steps-12000", "RESULTS.md")
     assert reproduce.run_name("peg", "full", 42, longer.suffix) == "rep-peg-full-s42-steps12000"
     assert reproduce.options(["--steps", "12000", "--results", "r"]).results == "r"
-    vphi = reproduce.options(["--recipe", "vphi"])
-    assert vphi.train_args == list(reproduce.RECIPES["vphi"]) and vphi.suffix == "-vphi"
-    assert vphi.results == os.path.join("results", "vphi")
-    both = reproduce.options(["--recipe", "vphi", "--steps", "12000"])
-    assert both.train_args[-2:] == ["--steps", "12000"] and both.suffix == "-vphi-steps12000"
-    assert both.report_to == os.path.join("results", "vphi-steps-12000", "RESULTS.md")
-    assert reproduce.RECIPES["vphi"] == ("--vae-steps", "3000", "--vae-phi", "1", "--set",
-                                         "proxy_normalized=True")  # what the README names
-    for bad in (["--small", "--steps", "12000"], ["--small", "--recipe", "vphi"],
-                ["--recipe", "nope"]):
-        with pytest.raises(SystemExit):
-            reproduce.options(bad)
+    with pytest.raises(SystemExit):
+        reproduce.options(["--small", "--steps", "12000"])
+
+
+def test_reproduce_refuses_bad_flags_before_any_work(workdir, capsys):
+    """Each bad value gets argparse's answer at parse time: the usage, one line naming the flag
+    and the value, exit status 2."""
+    import reproduce
+
+    counts = ("--workers", "--trials", "--val-trials", "--pairs", "--frame-pairs", "--windows",
+              "--steps")
+    bad = [(flag, value) for flag in counts for value in ("0", "-3", "two")]
+    bad += [("--budget-min", "-1"), ("--budget-min", "soon"), ("--seeds", "-1"),
+            ("--seeds", "x"), ("--seeds", "42,,43"), ("--tasks", "nope"),
+            ("--variants", "camera_first"), ("--ckpt", "missing.pt"), ("--ablations", "held")]
+    for flag, value in bad:
+        with pytest.raises(SystemExit) as stop:
+            reproduce.options([flag, value])
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and err.startswith("usage:"), (flag, value)
+        (line,) = [x for x in err.splitlines() if "error:" in x]
+        assert f"error: argument {flag}: " in line and repr(value) in line, line
+    with pytest.raises(SystemExit) as stop:
+        reproduce.options(["reliance", "--out", "r.json"])  # no checkpoint to probe
+    assert stop.value.code == 2 and "--ckpt" in capsys.readouterr().err
+    opts = reproduce.options(["--budget-min", "0", "--seeds", "0,43", "--tasks", "usb,peg",
+                              "--variants", "rgb,full"])
+    assert (opts.budget_min, opts.seeds, opts.tasks) == (0, [0, 43], ["usb", "peg"])
+    assert opts.variants == ["rgb", "full"]
 
 
 def test_reproduce_plan_puts_whole_ladders_first():
+    """A training seed at a time, the headline pair first, a variant at a time over the tasks
+    (insertion first), and only the ladder's cells."""
     import reproduce
 
     runs = reproduce.plan(["pick", "lift", "peg"], reproduce.VARIANT_ORDER, [42, 43])
-    assert len(runs) == 3 * 8 * 2 and len(set(runs)) == len(runs)
-    ladder = ("rgb", "full", "camera_first", "naive", "videoclean")
-    assert runs[:10] == [("peg", v, 42) for v in ladder] + [("lift", v, 42) for v in ladder]
-    assert runs[15][1] == "force_only" and runs[23] == ("pick", "no_videoclean", 42)
-    assert {s for _, _, s in runs[:24]} == {42}  # a training seed at a time
+    first = [("peg", "rgb", 42), ("lift", "rgb", 42), ("pick", "rgb", 42),
+             ("peg", "full", 42), ("lift", "full", 42), ("pick", "full", 42)]
+    assert len(runs) == 2 * 12 and runs[:6] == first
+    assert runs[6:12] == [("peg", "naive", 42), ("lift", "naive", 42), ("peg", "videoclean", 42),
+                          ("lift", "videoclean", 42), ("peg", "force_only", 42),
+                          ("peg", "bias_only", 42)]
+    assert runs[12:] == [(t, v, 43) for t, v, _ in runs[:12]]
+    assert all(v in reproduce.LADDER[t] for t, v, _ in runs)
 
 
 @pytest.mark.parametrize("name", sorted(tasks.TASKS))
