@@ -2132,8 +2132,9 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
         with open(reproduce.record_path("peg", r["variant"], 42, "res"), "w") as f:
             json.dump(r | {"commit": reproduce.SAME_LOSSES[-1]}, f)
     text = reproduce.report("res", "RESULTS.md")
-    k = sum(records["full"]["eval"])
-    assert f"| peg | - / - / - | - / - / - | - / - / - | {k} / - / - of 2 ({k} / 2) |" in text
+    j, k = sum(records["rgb"]["eval"]), sum(records["full"]["eval"])
+    assert (f"| peg | {j} / - / - of 2 ({j} / 2) | - / - / - | - / - / - | "
+            f"{k} / - / - of 2 ({k} / 2) |") in text
     assert "| full - rgb | peg | 42 | 2 |" in text and "Left out (0): none." in text
     assert "VideoClean agreement on `peg`" in text and "| full | rgb |" in text
     assert "Pixel-contact misalignment: 40 consecutive frame pairs" in text
