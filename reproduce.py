@@ -285,16 +285,14 @@ def ablation_list(text) -> list:
 
 def touch_ablation(opts):
     """Does a touch run use touch in closed loop, and which touch? Each recorded touch run whose
-    checkpoint is on disk is evaluated again on its evaluation seeds, shown as touch the
-    episode's first frame at every step (frozen: the grasp, no later contact), another
-    episode's first frame (swapped: a familiar grasp, not this one) or the resting gel (rest),
-    as `eval.py --touch`. One JSON per run and ablation (skipped when written). Where every
-    evaluation episode starts with nothing in contact, the first frame is the resting gel, so
-    frozen and swapped show what rest shows and only rest is run. `opts.ablations` picks which
-    of the three run elsewhere. A checkpoint retrained since its record (its folder's
-    eval.json differs from the record's) is another draw: that evaluation is copied beside
-    the new ablations as `<run>-observed.json`, and they name it, so that the report pairs
-    them with it from the tracked results alone.
+    checkpoint is on disk is evaluated again on its evaluation seeds (`eval.py --touch`), shown
+    as touch the episode's first frame at every step (frozen: the grasp, no later contact),
+    another episode's first frame (swapped: a familiar grasp, not this one) or the resting gel
+    (rest); one JSON per run and ablation, skipped when written. Where every episode starts out
+    of contact, the first frame is the resting gel, so only rest runs; elsewhere
+    `opts.ablations` picks. A checkpoint retrained since its record (its eval.json differs) is
+    another draw: its evaluation is copied beside the new ablations (`<run>-observed.json`),
+    which name it, so the report pairs them with it from the tracked results alone.
     Returns {(task, variant): {"observed" or ablation: {training seed: (trials,) bool}}}."""
     import envs
     import eval as evaluation
@@ -664,8 +662,8 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
               "points, over the training seeds both have; 95 % interval of a hierarchical "
               "bootstrap (10,000 resamples of the training seeds, then of the trials within "
               "each, the two variants' trials paired by evaluation seed).", "",
-              "| difference | task | training seeds | trials a seed | mean | 95 % interval |",
-              "|---|---|---|---|---|---|"]
+              "| difference | task | training seeds | trials a seed | mean (points) "
+              "| 95 % interval |", "|---|---|---|---|---|---|"]
     for a, b in PAIRS:
         cells = [(shown[t], by.get((t, a), {}), by.get((t, b), {})) for t in LADDER]
         for label, x, y in cells + [("suite", suite.get(a, {}), suite.get(b, {}))]:
@@ -723,7 +721,8 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
             for t in [*LADDER, *outside] for v in VARIANT_ORDER if (t, v) in by]
     if bars:
         fig = os.path.join(root, "success.png")
-        plots.results_bars(bars, fig, "evaluation seeds, training seeds pooled")
+        plots.results_bars(bars, fig, "evaluation seeds, training seeds pooled (Wilson: "
+                           "trials only)")
         link = os.path.relpath(fig, os.path.dirname(out) or ".")
         lines += ["", f"![success per task and variant]({link})", "",
                   "The figure pools each cell's training seeds: its 95 % Wilson intervals cover "
