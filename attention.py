@@ -124,35 +124,19 @@ def build_mask(layout: TokenLayout, videoclean: bool) -> torch.Tensor:
     return allowed | torch.eye(len(layout), dtype=torch.bool)
 
 
-def action_future_touch(layout: TokenLayout) -> torch.Tensor:
-    """(N, N) True where an action query meets a noisy future-touch key: what
-    Config.future_touch_dropout hides from some training samples; within a block, where
-    bias_matrix adds b_c."""
-    g = layout.group
-    return (g == ACTION)[:, None] & (g == FUTURE_TACTILE)[None, :]
-
-
-def bias_matrix(layout: TokenLayout, block_bias: torch.Tensor) -> torch.Tensor:
-    """I^c b_c of eq:biased_attention: (B, C) block biases -> (B, N, N), b_i on the logits of
-    each action query of block i reading a tactile key of block i (its noisy future touch)."""
-    b = layout.block
-    hit = action_future_touch(layout) & (b[:, None] == b[None, :])
-    index = (b - 1).clamp(min=0)[None].expand(block_bias.shape[0], -1)  # (B, N): each's block
-    return hit[None] * block_bias.gather(1, index)[:, :, None]  # (1, N, N) * (B, N, 1)
-
-
-def action_touch_keys(layout: TokenLayout) -> torch.Tensor:
-    """(N, N) 1.0 where an action query reads a tactile key (history or future), else 0.0: where
-    Config.touch_offset's learned offset adds to the logits."""
-    g = layout.group
-    return ((g == ACTION)[:, None] & is_touch(g)[None, :]).float()
-
-
-def additive_mask(allowed: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
-    """Allowed-matrix (N, N) and optional bias (B, N, N) -> the float mask (B or 1, 1, N, N)
-    that eq:appendix_attention_logit adds to q k / sqrt(d): M^causal + M^vc + B^tau."""
+def logit_mask(layout: TokenLayout, allowed: torch.Tensor,
+               block_bias: torch.Tensor | None = None) -> torch.Tensor:
+    """What eq:biased_attention (eq:appendix_attention_logit) adds to q k / sqrt(d), as one
+    float mask (B or 1, 1, N, N): M^causal + M^vc (0 where `allowed` (N, N), else -inf) plus
+    I^c b_c, block c's bias (column c - 1 of block_bias (B, C)) on the logit of each action
+    query of block c reading a noisy future-touch key of block c."""
     mask = torch.zeros(allowed.shape, device=allowed.device).masked_fill(~allowed, -torch.inf)
-    return (mask[None] if bias is None else mask + bias)[:, None]
+    if block_bias is None:
+        return mask[None, None]
+    g, b = layout.group.to(allowed.device), layout.block.to(allowed.device)
+    same = (g == ACTION)[:, None] & (g == FUTURE_TACTILE)[None, :] & (b[:, None] == b[None, :])
+    column = (b - 1).clamp(min=0)[None].expand(block_bias.shape[0], -1)  # (B, N)
+    return (mask + same * block_bias.gather(1, column)[:, :, None])[:, None]
 
 
 def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor,

@@ -19,26 +19,24 @@ import proxy
 # ----------------------------------------------------------------------------- config
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Variant:
     """Which parts of Tactile-WAM are on (the paper's tables)."""
 
     tactile: bool  # tactile history and future-tactile tokens at all
-    videoclean: bool  # eq:videoclean: video queries never read tactile keys
-    proxy_loss: bool  # eq:force_loss: SmoothL1 on Phi of decoded predicted touch
-    touch_bias: bool  # eq:biased_attention: contact-change bias on action -> touch logits
-    gate: bool = False  # not in the paper: touch history shown only where ||F_obs|| > theta
-    sets: tuple = ()  # not in the paper: (Config field, value) pairs, beneath any override
+    videoclean: bool = False  # eq:videoclean: video queries never read tactile keys
+    proxy_loss: bool = False  # eq:force_loss: SmoothL1 on Phi of decoded predicted touch
+    touch_bias: bool = False  # eq:biased_attention: contact-change bias on action -> touch logits
 
 
 VARIANTS = {
-    "rgb": Variant(False, False, False, False),  # DreamZero-like, no touch tokens
-    "naive": Variant(True, False, False, False),  # Naive VT-WAM
-    "videoclean": Variant(True, True, False, False),
-    "full": Variant(True, True, True, True),
-    "no_videoclean": Variant(True, False, True, True),
-    "force_only": Variant(True, True, True, False),
-    "bias_only": Variant(True, True, False, True),
+    "rgb": Variant(tactile=False),  # DreamZero-like, no touch tokens
+    "naive": Variant(tactile=True),  # Naive VT-WAM
+    "videoclean": Variant(tactile=True, videoclean=True),
+    "full": Variant(tactile=True, videoclean=True, proxy_loss=True, touch_bias=True),
+    "no_videoclean": Variant(tactile=True, proxy_loss=True, touch_bias=True),
+    "force_only": Variant(tactile=True, videoclean=True, proxy_loss=True),
+    "bias_only": Variant(tactile=True, videoclean=True, touch_bias=True),
 }
 
 
@@ -70,18 +68,12 @@ class Config:
     shift: float = 5.0  # Wan's sigma shift, s' = shift s / (1 + (shift - 1) s)
     sample_steps: int = 10  # Euler steps per block at inference (DreamZero: 16 UniPC, CFG 5)
     execute: int = 8  # actions executed from each predicted chunk before replanning
+    # The training recipe, the same for every variant with touch (chosen on validation seeds).
     lambda_tactile: float = 0.1  # lambda_tau of eq:total_loss; the paper gives no value
     lambda_proxy: float = 0.05  # eq:force_loss
-    touch_dropout: float = 0.1  # P(a sample's touch history is hidden), as N0-TWAM's p = 0.1
+    touch_dropout: float = 0.1  # P(a sample's touch history is hidden), N0-TWAM's p = 0.1
     touch_warmup: float = 1.0  # not in the paper: the first fraction of training, over which
     # that P falls linearly from 1 to touch_dropout (the camera learns first)
-    future_touch_dropout: float = 0.0  # not in the paper: P(a sample's action queries may not
-    # read its noisy future touch in training), so the camera also carries the grip decisions
-    touch_offset: float = 0.0  # not in the paper: start of a learned per-head offset on the
-    # logits of action queries reading touch keys (0: none), to balance video and touch
-    proxy_normalized: bool = True  # L_proxy on Phi / its spread on the demos (paper silent)
-    proxy_samples: int = 0  # not in the paper: L_proxy decodes only a batch's first k samples
-    # (0: all); the batch is shuffled, so their mean estimates the batch's at k/B of the decode
     # touch-aware bias (eq:force_score, eq:bias_map): the paper gives no values; these suit the
     # tiny preset's Phi (64 x 32 mosaics, anchors 4 frames apart), not derived for the full one
     bias_alpha: float = 2.0
@@ -115,28 +107,15 @@ class Config:
             raise ValueError(f"touch_dropout must be in [0, 1), got {self.touch_dropout=}")
         if not 0 <= self.touch_warmup <= 1:
             raise ValueError(f"touch_warmup must be in [0, 1], got {self.touch_warmup=}")
-        if not 0 <= self.future_touch_dropout < 1 or (self.future_touch_dropout
-                                                       and not self.parts.tactile):
-            raise ValueError(f"future_touch_dropout must be in [0, 1), and 0 without touch, got "
-                             f"{self.future_touch_dropout=} for {self.variant=}")
-        if self.touch_offset > 0 or (self.touch_offset and not self.parts.tactile):
-            raise ValueError(f"touch_offset must be <= 0, and 0 without touch, got "
-                             f"{self.touch_offset=} for {self.variant=}")
-        if self.proxy_samples < 0:
-            raise ValueError(f"proxy_samples must be >= 0 (0: the whole batch), got "
-                             f"{self.proxy_samples=}")
-        if self.parts.gate and min(self.bias_alpha, self.bias_max) <= 0:  # the gate reads b_c > 0
-            raise ValueError(f"the gate needs bias_alpha, bias_max > 0, got {self.bias_alpha=}")
         if self.attention not in ("sdpa", "flex"):
             raise ValueError(f"attention must be 'sdpa' or 'flex', got {self.attention=}")
 
     @classmethod
     def preset(cls, name: str, variant: str = "full", **overrides) -> "Config":
-        """The preset's sizes, then the variant's settings, then the overrides (`--set`)."""
+        """The preset's sizes, then the overrides (`--set`)."""
         if name not in PRESETS:
             raise ValueError(f"unknown preset {name=}; valid: {sorted(PRESETS)}")
-        sets = dict(VARIANTS[variant].sets) if variant in VARIANTS else {}
-        return cls(**{**PRESETS[name], **sets, "variant": variant, **overrides})
+        return cls(**{**PRESETS[name], "variant": variant, **overrides})
 
     @property
     def parts(self) -> Variant:
@@ -524,8 +503,9 @@ INPUT_KEYS = {(attn.VIDEO, True): "clean_video", (attn.VIDEO, False): "video",
               (attn.STATE, False): "state"}  # the input that each run of tokens embeds
 
 
-class TactileWAM(nn.Module):
-    """The Wan DiT over video, touch, action and state tokens (paper Sec. 4, App. B)."""
+class WanDiT(nn.Module):
+    """The Wan DiT over video, touch, action and state tokens (paper Sec. 4, App. B): its
+    modules, the token sequence, the blocks and the heads; TactileWAM adds the method."""
 
     def __init__(self, cfg: Config):
         super().__init__()
@@ -544,11 +524,9 @@ class TactileWAM(nn.Module):
             self.tactile_embedding = nn.Linear(4 * z, d)
             self.tactile_modality = nn.Parameter(torch.zeros(d))
             self.tactile_head = nn.Linear(d, 4 * z)
-        if parts.gate or cfg.drops_touch:  # what hidden touch history is shown as
+        if cfg.drops_touch:  # what hidden touch history is shown as
             self.no_contact = nn.Parameter(torch.zeros(d))
-        if cfg.touch_offset:
-            self.touch_offset = nn.Parameter(torch.full((cfg.heads,), cfg.touch_offset))
-        if parts.proxy_loss:  # Phi's spread on the demos, fitted by train.py if proxy_normalized
+        if parts.proxy_loss:  # Phi's spread on the demos, fitted by train.py
             self.register_buffer("proxy_scale", torch.ones(6))
         self.action_embedding = nn.Linear(cfg.action_dim, d)
         self.action_time = nn.Sequential(nn.Linear(2 * d, d), nn.SiLU(), nn.Linear(d, d))
@@ -569,7 +547,6 @@ class TactileWAM(nn.Module):
             self.layout, allowed, rope = self.sequence()
         self.register_buffer("allowed", allowed, persistent=False)
         self.register_buffer("rope", rope, persistent=False)
-        self.register_buffer("mask", attn.additive_mask(allowed), persistent=False)
         self.sampling = {}  # block -> its sampling sequence(), built on first use
         self.initialize_weights()
 
@@ -614,12 +591,11 @@ class TactileWAM(nn.Module):
         def touch(lat):  # 2x2 patches of 4 z values, a linear layer, the modality embedding
             return self.tactile_embedding(patchify(lat)) + self.tactile_modality
 
-        def history(lat):  # where `touch_shown` (B, latents) is False: the no-contact token
-            x, shown = touch(lat), inputs.get("touch_shown")
-            if shown is None:
+        def history(lat):  # a sample whose `touch_keep` (B,) is False: the no-contact token
+            x, keep = touch(lat), inputs.get("touch_keep")
+            if keep is None:
                 return x
-            shown = shown.repeat_interleave(x.shape[1] // shown.shape[1], dim=1)[..., None]
-            return torch.where(shown, x, self.no_contact.to(x.dtype))
+            return torch.where(keep[:, None, None], x, self.no_contact.to(x.dtype))
 
         embed = {attn.VIDEO: lambda lat: self.patch_embedding(lat).flatten(2).transpose(1, 2),
                  attn.TACTILE_HISTORY: history, attn.FUTURE_TACTILE: touch,
@@ -676,6 +652,18 @@ class TactileWAM(nn.Module):
         unit = to_unit(frames.to(self.device), size)
         return self.vae.encode(vae_input(unit)), unit
 
+    def latents(self, batch: dict, key: str) -> torch.Tensor:
+        """batch[key + '_latents'], or the frozen VAE's encoding of batch[key]."""
+        z = batch.get(f"{key}_latents")
+        if z is None:
+            z = self.encode(batch[key], self.cfg.image_size if key == "video"
+                            else self.cfg.tactile_size)[0]
+        return z.to(self.device)
+
+
+class TactileWAM(WanDiT):
+    """Tactile-WAM on the DiT: the training objective (eq:total_loss) and the policy's sampler."""
+
     def block_bias(self, tactile_unit, tactile_prev, blocks):
         """b_c for blocks 1..blocks from observed frames only, (B, blocks)."""
         cfg = self.cfg
@@ -690,31 +678,6 @@ class TactileWAM(nn.Module):
         unit, c = to_unit(tactile.to(self.device), self.cfg.tactile_size), self.cfg.blocks
         return {"tactile_proxy": proxy.transition_proxy(unit, c),
                 "touch_bias": self.block_bias(unit, tactile_prev, c)}
-
-    def touch_shown(self, bias: torch.Tensor, latents: int, keep=None):
-        """Which clean touch latents are shown (B, latents), or None where all are: with the
-        gate, latent j only if its block's b_c > 0 (||F_obs|| > theta); `keep` (B,) bool."""
-        if not self.cfg.parts.gate and keep is None:
-            return None
-        j = torch.arange(latents, device=bias.device)  # latent j ends at anchor ceil(j / L)
-        block = (j + self.cfg.latents_per_block - 1) // self.cfg.latents_per_block
-        shown = bias[:, block] > 0  # with dropout alone, every latent of a kept sample
-        if not self.cfg.parts.gate:
-            shown = torch.ones_like(shown)
-        return shown if keep is None else shown & keep.to(bias.device)[:, None]
-
-    def attention_mask(self, layout, mask, bias=None, future_keep=None):
-        """The additive mask plus, in variants with it, eq:biased_attention's bias from b_c, and
-        with touch_offset its learned offset: (B or 1, 1 or heads, N, N). future_keep (B,) bool:
-        where False, that sample's action queries do not read its noisy future touch."""
-        if bias is not None and self.cfg.parts.touch_bias:
-            mask = mask + attn.bias_matrix(layout, bias)[:, None]
-        if self.cfg.touch_offset:
-            mask = mask + self.touch_offset[:, None, None] * attn.action_touch_keys(layout)
-        if future_keep is not None:
-            cut = attn.action_future_touch(layout).to(mask.device) & ~future_keep[:, None, None]
-            mask = mask.masked_fill(cut[:, None], -torch.inf)
-        return mask
 
     def forward(self, batch: dict, generator=None, noise: dict | None = None) -> tuple:
         """forward(batch) -> (loss, logs), so DDP and FSDP wrappers see the training call."""
@@ -740,117 +703,148 @@ class TactileWAM(nn.Module):
             # Its own stream keeps the other draws put; its draws are the same at any P.
             u = torch.rand(batch_size, generator=streams["touch"])
             noise["touch_keep"] = u >= cfg.touch_hidden_at(progress)
-        if cfg.future_touch_dropout and not sampling:
-            u = torch.rand(batch_size, generator=streams["future"])
-            noise["future_keep"] = u >= cfg.future_touch_dropout
         return noise
 
     def loss(self, batch: dict, generator=None, noise: dict | None = None) -> tuple:
         """eq:total_loss (eq:appendix_model_objective) on a batch, keys as train.batch_spec ->
-        (loss, logs of each term): flow matching of video, action and touch, the proxy loss."""
-        cfg, parts, dev = self.cfg, self.cfg.parts, self.device
-        b, c, lpb = batch["video"].shape[0], cfg.blocks, cfg.latents_per_block
-        noise = {k: v.to(dev) for k, v in (noise or self.draw_noise(b, generator)).items()}
-        # One noise level per causal block, shared by its video, tactile and action targets.
+        (loss, logs of each term), in the paper's steps: the noisy inputs, one pass of the
+        denoiser, the flow-matching losses, the proxy loss."""
+        b = batch["video"].shape[0]
+        noise = {k: v.to(self.device) for k, v in (noise or self.draw_noise(b, generator)).items()}
+        inputs, targets, touch = self.noisy_inputs(batch, noise)
         sigma = self.schedule.sigmas[noise["level"]]  # (B, C)
+        bias = touch.get("touch_bias") if self.cfg.parts.touch_bias else None
+        v = self.denoise(self.layout, inputs, self.layout.levels(sigma * self.cfg.train_levels),
+                         self.text_context(batch["text_tokens"].to(self.device)), self.rope,
+                         attn.logit_mask(self.layout, self.allowed, bias))
+        weight = self.schedule.weights[noise["level"]]  # (B, C)
+        losses = {k: weighted_mse(v[k], velocity_target(x0, noise[k]), weight, valid,
+                                  self.cfg.blocks) for k, (x0, valid) in targets.items()}
+        if self.cfg.parts.proxy_loss:
+            losses["proxy"] = self.proxy_term(inputs["tactile"], v["tactile"], sigma, touch)
+        return total_loss(losses, self.cfg)
+
+    def noisy_inputs(self, batch: dict, noise: dict) -> tuple:
+        """eq:flow_path with one level per causal block, shared by its video, touch and actions.
+        Returns the denoiser's inputs, the targets {name: (x0, valid)} and the observed touch
+        (F* `tactile_proxy`, b_c `touch_bias`, the latents `zt`, `frame_valid`)."""
+        cfg, dev, b = self.cfg, self.device, batch["video"].shape[0]
+        c, lpb, sigma = cfg.blocks, cfg.latents_per_block, self.schedule.sigmas[noise["level"]]
         s_lat = sigma.repeat_interleave(lpb, dim=1)[:, None, :, None, None]  # (B, 1, C L, 1, 1)
         s_act = sigma.repeat_interleave(cfg.actions_per_block, dim=1)[..., None]  # (B, K, 1)
         frame_valid = batch.get("frame_valid", torch.ones(b, cfg.frames, dtype=torch.bool)).to(dev)
         # A future latent is valid when all 4 frames it encodes are: (B, C L, 1, 1, 1).
         latent_valid = frame_valid[:, 1:].unflatten(1, (c * lpb, 4)).all(-1)[..., None, None, None]
-        zv, action, clean = self.latents(batch, "video"), batch["action"].to(dev), 1 + (c - 1) * lpb
-        inputs = {"clean_video": zv[:, :, :clean],
+        n_past = 1 + (c - 1) * lpb  # latent frames of the clean blocks 0..C-1
+        zv, action = self.latents(batch, "video"), batch["action"].to(dev)
+        inputs = {"clean_video": zv[:, :, :n_past],
                   "video": interpolate(zv[:, :, 1:], noise["video"], s_lat),
                   "action": interpolate(action, noise["action"], s_act),
                   "state": batch["state"].to(dev)}
         targets = {"video": (zv[:, :, 1:], latent_valid),
                    "action": (action, batch["action_mask"].to(dev))}
-        bias, future_keep = None, None
-        if parts.tactile:
-            zt = self.latents(batch, "tactile")
-            inputs.update(clean_tactile=zt[:, :, :clean],
-                          tactile=interpolate(zt[:, :, 1:], noise["tactile"], s_lat))
-            targets["tactile"] = (zt[:, :, 1:], latent_valid)
-            touch = {k: batch[k].to(dev) for k in ("tactile_proxy", "touch_bias") if k in batch}
-            if len(touch) < 2:
-                touch = self.touch_targets(batch["tactile"], batch["tactile_prev"])
-            bias = touch["touch_bias"]
-            keep = noise.get("touch_keep") if self.training else None  # dropout trains only
-            inputs["touch_shown"] = self.touch_shown(bias, clean, keep)
-            future_keep = noise.get("future_keep") if self.training else None
-        v = self.denoise(self.layout, inputs, self.layout.levels(sigma * cfg.train_levels),
-                         self.text_context(batch["text_tokens"].to(dev)), self.rope,
-                         self.attention_mask(self.layout, self.mask, bias, future_keep))
-        weight = self.schedule.weights[noise["level"]]  # (B, C)
-        losses = {k: weighted_mse(v[k], velocity_target(x0, noise[k]), weight, valid, c)
-                  for k, (x0, valid) in targets.items()}
-        if parts.proxy_loss:  # transition k (frame k - 1 -> k) is valid when frame k is
-            k = cfg.proxy_samples or b
-            x0_hat = predict_x0(inputs["tactile"][:k], v["tactile"][:k], s_lat[:k])
-            f_hat = proxy.predicted_proxy(self.vae, zt[:k], x0_hat, c, lpb)
-            scale = self.proxy_scale if cfg.proxy_normalized else 1.0
-            losses["proxy"] = proxy.proxy_loss(f_hat / scale, touch["tactile_proxy"][:k] / scale,
-                                               frame_valid[:k, 1:].unflatten(1, (c, -1)))
-        lambdas = {"video": 1, "action": 1, "tactile": cfg.lambda_tactile,
-                   "proxy": cfg.lambda_proxy}
-        total = sum(lambdas[k] * x for k, x in losses.items())  # eq:total_loss
-        return total, {"loss": total.item(), **{k: x.item() for k, x in losses.items()}}
+        if not cfg.parts.tactile:
+            return inputs, targets, {}
+        zt = self.latents(batch, "tactile")
+        inputs.update(clean_tactile=zt[:, :, :n_past],
+                      tactile=interpolate(zt[:, :, 1:], noise["tactile"], s_lat))
+        targets["tactile"] = (zt[:, :, 1:], latent_valid)
+        touch = ({k: batch[k].to(dev) for k in ("tactile_proxy", "touch_bias")} if "touch_bias"
+                 in batch else self.touch_targets(batch["tactile"], batch["tactile_prev"]))
+        if self.training and "touch_keep" in noise:  # touch dropout trains only
+            inputs["touch_keep"] = noise["touch_keep"]
+        return inputs, targets, {**touch, "zt": zt, "frame_valid": frame_valid}
 
-    def latents(self, batch: dict, key: str) -> torch.Tensor:
-        """batch[key + '_latents'], or the frozen VAE's encoding of batch[key]."""
-        z = batch.get(f"{key}_latents")
-        if z is None:
-            z = self.encode(batch[key], self.cfg.image_size if key == "video"
-                            else self.cfg.tactile_size)[0]
-        return z.to(self.device)
+    def proxy_term(self, x_s: torch.Tensor, v: torch.Tensor, sigma: torch.Tensor,
+                   touch: dict) -> torch.Tensor:
+        """eq:force_loss on eq:predicted_proxy: Phi of the decoded x0-hat against F*, each of
+        Phi's six numbers over its spread on the demos (the paper is silent on Phi's scale; raw,
+        it is about 1e-7 of the loss). Transition k (frame k - 1 -> k) counts if frame k does."""
+        c, lpb = self.cfg.blocks, self.cfg.latents_per_block
+        s_lat = sigma.repeat_interleave(lpb, dim=1)[:, None, :, None, None]  # (B, 1, C L, 1, 1)
+        f_hat = proxy.predicted_proxy(self.vae, touch["zt"], predict_x0(x_s, v, s_lat), c, lpb)
+        valid = touch["frame_valid"][:, 1:].unflatten(1, (c, -1))  # (B, C, n)
+        return proxy.proxy_loss(f_hat / self.proxy_scale,
+                                touch["tactile_proxy"] / self.proxy_scale, valid)
 
     @torch.no_grad()
     def sample(self, obs: dict, block: int = 1, steps: int | None = None, use_cache: bool = True,
                generator: torch.Generator | None = None, noise: dict | None = None) -> dict:
-        """Predict block `block` (1..C) from the clean past by Euler steps on the flow ODE.
+        """Predict block `block` (1..C) from the clean past: the prefill of the past's cache,
+        then Euler steps on the flow ODE.
 
         obs: video, tactile uint8 (B, 1 + (block - 1) 4 L, 3, H, W) observed in this window,
         tactile_prev (B, 3, Ht, Wt), state (B, D_a) normalised, text_tokens (B, text_len).
         Returns latents video, tactile (B, z, L, h, w), actions action_normalized and action
         (B, K, D_a), and the block's touch bias (B,). use_cache=False recomputes the past."""
-        cfg, parts, dev = self.cfg, self.cfg.parts, self.device
-        if not 1 <= block <= cfg.blocks:
-            raise ValueError(f"block must be in 1..{cfg.blocks}, got {block=}")
-        need = 1 + (block - 1) * cfg.frames_per_block
-        for key in ["video", "tactile"] if parts.tactile else ["video"]:
-            if obs[key].ndim != 5 or obs[key].shape[1] != need:
-                raise ValueError(f"obs[{key!r}] must be (B, {need}, 3, H, W) for {block=}, "
-                                 f"got {tuple(obs[key].shape)}")
-        if block not in self.sampling:
-            self.sampling[block] = self.sequence(now=block)
-        layout, allowed, rope = self.sampling[block]
-        rope, n = rope.to(dev), int(layout.clean.sum())  # the first n tokens are the clean past
-        zv, b = self.encode(obs["video"], cfg.image_size)[0], obs["video"].shape[0]
-        noise = noise or self.draw_noise(b, generator, sampling=True)
-        x = {k: v.to(dev) for k, v in noise.items()}
-        clean, bias = {"clean_video": zv}, torch.zeros(b, cfg.blocks, device=dev)
-        if parts.tactile:
-            clean["clean_tactile"], unit = self.encode(obs["tactile"], cfg.tactile_size)
-            bias[:, :block] = self.block_bias(unit, obs["tactile_prev"], block)
-            clean["touch_shown"] = self.touch_shown(bias, clean["clean_tactile"].shape[2])
-        mask = self.attention_mask(layout, attn.additive_mask(allowed.to(dev)), bias)
-        text_kv, state = self.text_keys_values(obs["text_tokens"].to(dev)), obs["state"].to(dev)
-        past, now = layout.select(slice(None, n)), layout.select(slice(n, None))
-        if use_cache:  # clean tokens read only clean tokens, so their k/v never change
-            zeros = torch.zeros(b, n, device=dev)
-            caches = self.run_blocks(self.embed_tokens(past, clean, zeros), zeros, text_kv,
-                                     rope[:, :n], mask[:, :, :n, :n])[2]
-        sigmas = self.schedule.inference_sigmas(steps or cfg.sample_steps).tolist()
-        for s, s_next in zip(sigmas[:-1], sigmas[1:]):
-            level = torch.full((b, cfg.blocks), s * cfg.train_levels, device=dev)
-            noisy = {**x, "state": state[:, None]}  # video, action and touch at level s
-            if use_cache:
-                v = self.denoise(now, noisy, now.levels(level), text_kv, rope[:, n:],
-                                 mask[:, :, n:], caches)
-            else:
-                v = self.denoise(layout, {**clean, **noisy}, layout.levels(level), text_kv, rope,
-                                 mask)
-            x = {k: euler_step(x[k], v[k], s, s_next) for k in x}
+        layout, allowed, rope = self.sampling_sequence(block)
+        past, bias = self.observed_past(obs, block)
+        mask = attn.logit_mask(layout, allowed, bias if self.cfg.parts.touch_bias else None)
+        b, n = bias.shape[0], int(layout.clean.sum())  # the first n tokens are the clean past
+        text_kv = self.text_keys_values(obs["text_tokens"].to(self.device))
+        x = {k: v.to(self.device) for k, v in
+             (noise or self.draw_noise(b, generator, sampling=True)).items()}
+        state = obs["state"].to(self.device)[:, None]
+        if use_cache:
+            caches = self.prefill(layout.select(slice(None, n)), past, text_kv, rope[:, :n],
+                                  mask[:, :, :n, :n])
+            x = self.euler_loop(layout.select(slice(n, None)), x, state, text_kv, rope[:, n:],
+                                mask[:, :, n:], steps, caches)
+        else:
+            x = self.euler_loop(layout, x, state, text_kv, rope, mask, steps, past=past)
         return {"video": x["video"], "tactile": x.get("tactile"),
                 "action_normalized": x["action"], "bias": bias[:, block - 1],
                 "action": unnormalize(x["action"], self.action_q01, self.action_q99)}
+
+    def sampling_sequence(self, block: int) -> tuple:
+        """sequence(now=block) on the model's device, built once per block."""
+        if not 1 <= block <= self.cfg.blocks:
+            raise ValueError(f"block must be in 1..{self.cfg.blocks}, got {block=}")
+        if block not in self.sampling:
+            layout, allowed, rope = self.sequence(now=block)
+            self.sampling[block] = layout, allowed.to(self.device), rope.to(self.device)
+        return self.sampling[block]
+
+    def observed_past(self, obs: dict, block: int) -> tuple:
+        """The clean past's latents {clean_video, clean_tactile}, and b_c (B, C) of blocks
+        1..block from observed touch alone (zero beyond)."""
+        cfg, need = self.cfg, 1 + (block - 1) * self.cfg.frames_per_block
+        for key in ["video", "tactile"] if cfg.parts.tactile else ["video"]:
+            if obs[key].ndim != 5 or obs[key].shape[1] != need:
+                raise ValueError(f"obs[{key!r}] must be (B, {need}, 3, H, W) for {block=}, "
+                                 f"got {tuple(obs[key].shape)}")
+        past = {"clean_video": self.encode(obs["video"], cfg.image_size)[0]}
+        bias = torch.zeros(past["clean_video"].shape[0], cfg.blocks, device=self.device)
+        if cfg.parts.tactile:
+            past["clean_tactile"], unit = self.encode(obs["tactile"], cfg.tactile_size)
+            bias[:, :block] = self.block_bias(unit, obs["tactile_prev"], block)
+        return past, bias
+
+    def prefill(self, layout, past: dict, text_kv, rope, mask) -> list:
+        """Each layer's (k, v) of the clean past: clean tokens read only clean tokens, so they
+        never change over the Euler steps (DreamZero's KV cache)."""
+        b = past["clean_video"].shape[0]
+        zeros = torch.zeros(b, len(layout), device=self.device)  # clean tokens: level 0
+        return self.run_blocks(self.embed_tokens(layout, past, zeros), zeros, text_kv, rope,
+                               mask)[2]
+
+    def euler_loop(self, layout, x: dict, state, text_kv, rope, mask, steps, caches=None,
+                   past=None) -> dict:
+        """Euler steps of dx/ds = v from s = 1 to 0 on the noisy block, every step at one level
+        for its video, touch and actions; `past`: recompute the clean past instead of caches."""
+        sigmas = self.schedule.inference_sigmas(steps or self.cfg.sample_steps).tolist()
+        for s, s_next in zip(sigmas[:-1], sigmas[1:]):
+            level = torch.full((state.shape[0], self.cfg.blocks), s * self.cfg.train_levels,
+                               device=self.device)
+            noisy = {**x, "state": state, **(past or {})}  # video, action and touch at level s
+            v = self.denoise(layout, noisy, layout.levels(level), text_kv, rope, mask, caches)
+            x = {k: euler_step(x[k], v[k], s, s_next) for k in x}
+        return x
+
+
+def total_loss(losses: dict, cfg: Config) -> tuple:
+    """eq:total_loss: L_video + L_action + lambda_tau L_tau + lambda_proxy L_proxy -> (the loss,
+    logs of it and of each term)."""
+    lambdas = {"video": 1, "action": 1, "tactile": cfg.lambda_tactile, "proxy": cfg.lambda_proxy}
+    total = sum(lambdas[k] * x for k, x in losses.items())
+    return total, {"loss": total.item(), **{k: x.item() for k, x in losses.items()}}

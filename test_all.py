@@ -2,6 +2,7 @@
 
 import dataclasses
 import functools
+import glob
 import hashlib
 import json
 import math
@@ -16,7 +17,7 @@ import attention as attn
 import envs
 import proxy
 import tasks
-from tactile_wam import (PRESETS, VARIANTS, CausalVAE, Config, FlowSchedule, TactileWAM,
+from tactile_wam import (PRESETS, VARIANTS, CausalVAE, Config, FlowSchedule, TactileWAM, Variant,
                          euler_step, interpolate, mosaic, normalize, patchify,
                          predict_x0, rope_angles, unnormalize, unpatchify, vae_input,
                          velocity_target)
@@ -202,7 +203,8 @@ def test_mask_properties_on_the_full_layout():
 def test_bias_touches_only_action_to_touch_of_the_same_block():
     lay = attn.token_layout(3, 2, 2, 3, 4)
     b = torch.tensor([[0.5, 1.0, 1.5]])
-    bias = attn.bias_matrix(lay, b)[0]
+    allowed = attn.build_mask(lay, videoclean=True)
+    bias = (attn.logit_mask(lay, allowed, b) - attn.logit_mask(lay, allowed))[0, 0].nan_to_num()
     rows, cols = bias.nonzero(as_tuple=True)
     assert (lay.group[rows] == attn.ACTION).all()
     assert (lay.group[cols] == attn.FUTURE_TACTILE).all()
@@ -219,14 +221,14 @@ def test_flex_attention_matches_sdpa():
     lay = attn.token_layout(2, 1, 4, 4, 3)
     n = len(lay)
     q, k, v = (torch.randn(2, 2, n, 16) for _ in range(3))
-    bias = attn.bias_matrix(lay, torch.tensor([[0.3, 0.7], [1.0, 0.0]]))
-    mask = attn.additive_mask(attn.build_mask(lay, True), bias)
+    mask = attn.logit_mask(lay, attn.build_mask(lay, True), torch.tensor([[0.3, 0.7],
+                                                                         [1.0, 0.0]]))
     try:
         flex = attn.attend(q, k, v, mask, "flex")
     except Exception as err:  # FlexAttention needs a compiler toolchain on some CPUs
         pytest.skip(f"FlexAttention unavailable here: {err}")
     torch.testing.assert_close(flex, attn.attend(q, k, v, mask, "sdpa"), atol=1e-5, rtol=1e-5)
-    per_head = mask + torch.tensor([-1.0, -3.0])[:, None, None] * attn.action_touch_keys(lay)
+    per_head = mask + torch.tensor([-1.0, -3.0])[:, None, None]  # a mask of its own per head
     torch.testing.assert_close(attn.attend(q, k, v, per_head, "flex"),
                                attn.attend(q, k, v, per_head, "sdpa"), atol=1e-5, rtol=1e-5)
 
@@ -405,17 +407,15 @@ def test_config_errors_name_the_field():
 
 def test_variants_are_the_papers_and_the_remedies():
     assert set(VARIANTS) == {"rgb", "naive", "videoclean", "full", "no_videoclean", "force_only",
-                             "bias_only", "gated", "camera_first"}
-    assert VARIANTS["gated"] == dataclasses.replace(VARIANTS["full"], gate=True)
-    assert not any(v.gate for name, v in VARIANTS.items() if name != "gated")
-    # camera_first is `full` with three Config values, which an override (--set) still beats
-    assert dataclasses.replace(VARIANTS["camera_first"], sets=()) == VARIANTS["full"]
-    assert not any(v.sets for name, v in VARIANTS.items() if name != "camera_first")
-    first, full = Config.preset("tiny", "camera_first"), Config.preset("tiny", "full")
-    assert (first.touch_dropout, first.touch_warmup, first.lambda_tactile) == (0.1, 1.0, 0.1)
-    assert dataclasses.replace(first, variant="full", touch_dropout=0.0, touch_warmup=0.0,
-                               lambda_tactile=1.0) == full
-    assert Config.preset("tiny", "camera_first", lambda_tactile=0.5).lambda_tactile == 0.5
+                             "bias_only"}
+    with pytest.raises(TypeError):  # keywords only: Variant(True, True) says nothing
+        Variant(True, True)
+    # One recipe for every variant: the Config's defaults, which an override (--set) beats.
+    for name in VARIANTS:
+        cfg = Config.preset("tiny", name)
+        assert (cfg.touch_dropout, cfg.touch_warmup, cfg.lambda_tactile) == (0.1, 1.0, 0.1)
+        assert cfg.drops_touch == VARIANTS[name].tactile  # rgb has no touch to drop
+    assert Config.preset("tiny", "full", lambda_tactile=0.5).lambda_tactile == 0.5
     rgb = TactileWAM(Config.preset("tiny", variant="rgb"))
     assert not hasattr(rgb, "tactile_embedding")
     assert not ((rgb.layout.group == attn.TACTILE_HISTORY)
@@ -553,10 +553,9 @@ def test_earlier_blocks_do_not_see_the_last_block():
         assert not torch.equal(a[key][-1], b[key][-1])
 
 
-@pytest.mark.parametrize("options", [{}, {"touch_offset": -2.0}])
-def test_cached_sampling_equals_recomputing_the_past(options):
+def test_cached_sampling_equals_recomputing_the_past():
     torch.manual_seed(3)
-    cfg = Config.preset("tiny", **options)
+    cfg = Config.preset("tiny")
     model = TactileWAM(cfg)
     _train_a_little(model)
     model.eval()
@@ -602,26 +601,8 @@ def test_proxy_weight_is_applied_exactly_once():
     off = TactileWAM(Config.preset("tiny", variant="videoclean", lambda_proxy=3.0))
     off.load_state_dict(model.state_dict(), strict=False)
     loss, logs = off.loss(example_batch(cfg), noise=_fixed_noise(model))
-    assert loss.item() == pytest.approx(logs["video"] + logs["action"] + logs["tactile"],
+    assert loss.item() == pytest.approx(logs["video"] + logs["action"] + 0.1 * logs["tactile"],
                                         rel=1e-6)
-
-
-def test_proxy_samples_decodes_only_the_first_k_samples():
-    cfg = Config.preset("tiny", proxy_samples=1)
-    torch.manual_seed(0)
-    model = _perturb(TactileWAM(cfg))
-    batch, noise = example_batch(cfg), _fixed_noise(model)
-    logs = model.loss(batch, noise=noise)[1]
-    model.cfg = Config.preset("tiny")  # the whole batch of one: the same proxy term
-    first = {k: v[:1] for k, v in batch.items()}
-    alone = model.loss(first, noise={k: v[:1] for k, v in noise.items()})[1]
-    assert logs["proxy"] == pytest.approx(alone["proxy"], rel=1e-5)
-    whole = model.loss(batch, noise=noise)[1]
-    assert whole["proxy"] != pytest.approx(logs["proxy"], rel=1e-3)  # sample 2 counts then
-    for key in ("video", "tactile", "action"):
-        assert logs[key] == pytest.approx(whole[key], rel=1e-6)
-    with pytest.raises(ValueError, match="proxy_samples"):
-        Config.preset("tiny", proxy_samples=-1)
 
 
 def test_frames_past_the_episode_end_are_not_trained():
@@ -708,34 +689,130 @@ def test_block_two_proxy_starts_from_the_observed_anchor():
     assert not torch.equal(a[:, 0], b[:, 0]) and torch.equal(a[:, 1], b[:, 1])
 
 
-# Losses of one fixed batch and noise, computed by commit d0995ee, before the speed work of
-# issue 9 (slices for index masks, precomputed RoPE and mask, cached text keys, the streamed
-# proxy decode). They matched bit for bit; rel 1e-6 leaves room for another CPU's kernels.
-# The proxy, decoded by channels-last convolutions since, sums in another order: rel 1e-5.
-D0995EE_LOSSES = {
-    "full": dict(loss=49.88941192626953, video=3.3602890968322754, tactile=20.86542510986328,
-                 action=25.66368865966797, proxy=0.00017360533820465207),
-    "rgb": dict(loss=39.4058837890625, video=2.1685447692871094, tactile=0.0,
-                action=37.23733901977539, proxy=0.0),
+# The loss fixture of the recipe (made at dfa10b9, before the study's options left the core):
+# weights that depend on each parameter's name only, a fixed Phi spread, example_batch() and
+# fixed draws, each ladder variant in eval and in train mode (where touch dropout hides sample
+# 1's history). RECIPE_LOSSES runs on any commit since 8e5a317, whose variant `camera_first`
+# was `full` at the recipe, so the commits that made records are checked against it too.
+RECIPE_LOSSES = """
+import json, zlib
+import torch
+from tactile_wam import VARIANTS, Config, TactileWAM
+from train import example_batch
+
+RECIPE = dict(touch_dropout=0.1, touch_warmup=1.0, lambda_tactile=0.1, proxy_normalized=True)
+out = {}
+for variant in ("rgb", "naive", "videoclean", "full", "force_only", "bias_only"):
+    if Config.preset("tiny").touch_dropout == 0.1 or variant == "rgb":  # the recipe's default
+        cfg = Config.preset("tiny", variant=variant)
+    else:
+        name = "camera_first" if variant == "full" else variant
+        cfg = Config.preset("tiny", variant=name, **{k: v for k, v in RECIPE.items()
+                                                     if k not in dict(VARIANTS[name].sets)})
+    model = TactileWAM(cfg)
+    with torch.no_grad():
+        for key, p in model.named_parameters():
+            r = torch.randn(p.shape, generator=torch.Generator().manual_seed(
+                zlib.crc32(key.encode())))
+            if p.ndim >= 2 and not key.endswith("modulation"):
+                p.copy_(r / (p.numel() / p.shape[0]) ** 0.5)
+            else:
+                p.copy_(1 + 0.1 * r if p.ndim == 1 and key.endswith("weight") else 0.1 * r)
+        if hasattr(model, "proxy_scale"):
+            model.proxy_scale.copy_(torch.tensor([3e-4, 2e-4, 1e-4, 4e-4, 5e-4, 6e-4]))
+    model.vae.freeze()
+    g = torch.Generator().manual_seed(0)
+    lat = (2, cfg.latent_channels, cfg.blocks * cfg.latents_per_block)
+    draws = {"level": torch.randint(0, cfg.train_levels, (2, cfg.blocks), generator=g),
+             "video": torch.randn(*lat, *cfg.latent_hw(cfg.image_size), generator=g),
+             "action": torch.randn(2, cfg.actions, cfg.action_dim, generator=g),
+             "tactile": torch.randn(*lat, *cfg.latent_hw(cfg.tactile_size), generator=g),
+             "touch_keep": torch.tensor([True, False])}
+    if not cfg.parts.tactile:
+        draws = {k: v for k, v in draws.items() if k not in ("tactile", "touch_keep")}
+    for mode in ("eval", "train"):
+        model.train(mode == "train")
+        logs = model.loss(example_batch(cfg), noise=draws)[1]
+        out[f"{variant}/{mode}"] = logs
+print(json.dumps(out))
+"""
+DFA10B9_LOSSES = {
+    "rgb/eval": dict(loss=2.673602819442749, video=1.8318835496902466, action=0.8417192697525024),
+    "rgb/train": dict(loss=2.673602819442749, video=1.8318835496902466, action=0.8417192697525024),
+    "naive/eval": dict(loss=2.7670514583587646, video=1.8059923648834229, action=0.836258053779602, tactile=1.2480087280273438),
+    "naive/train": dict(loss=2.715244770050049, video=1.781665563583374, action=0.8079938292503357, tactile=1.2558540105819702),
+    "videoclean/eval": dict(loss=2.7838172912597656, video=1.8263380527496338, action=0.8335296511650085, tactile=1.239494800567627),
+    "videoclean/train": dict(loss=2.770116090774536, video=1.823096513748169, action=0.8219283819198608, tactile=1.250913381576538),
+    "full/eval": dict(loss=3.941103219985962, video=1.8238773345947266, action=0.8425863981246948, tactile=1.2389204502105713, proxy=23.01494598388672),
+    "full/train": dict(loss=3.9259705543518066, video=1.8220577239990234, action=0.8282837867736816, tactile=1.2502119541168213, proxy=23.012157440185547),
+    "force_only/eval": dict(loss=3.934683322906494, video=1.8263380527496338, action=0.8335296511650085, tactile=1.239494800567627, proxy=23.017316818237305),
+    "force_only/train": dict(loss=3.9208521842956543, video=1.823096513748169, action=0.8219283819198608, tactile=1.250913381576538, proxy=23.014720916748047),
+    "bias_only/eval": dict(loss=2.790355920791626, video=1.8238773345947266, action=0.8425863981246948, tactile=1.2389204502105713),
+    "bias_only/train": dict(loss=2.775362730026245, video=1.8220577239990234, action=0.8282837867736816, tactile=1.2502119541168213),
 }
 
 
-@pytest.mark.parametrize("variant", sorted(D0995EE_LOSSES))
-def test_the_loss_of_a_fixed_batch_is_the_baselines(variant):
-    torch.manual_seed(0)
-    cfg = Config.preset("tiny", variant=variant)
-    model = _perturb(TactileWAM(cfg))
-    loss, logs = model.loss(example_batch(cfg), noise=_fixed_noise(model))
-    got = {"loss": loss.item(), **{k: logs.get(k, 0.0) for k in ("video", "tactile", "action",
-                                                                 "proxy")}}
-    want = D0995EE_LOSSES[variant]
-    assert got["proxy"] == pytest.approx(want["proxy"], rel=1e-5, abs=1e-12)
-    assert {k: got[k] for k in want if k != "proxy"} == pytest.approx(
-        {k: want[k] for k in want if k != "proxy"}, rel=1e-6)
+def _recipe_losses(cwd: str) -> dict:
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-c", RECIPE_LOSSES], cwd=cwd, capture_output=True,
+                         text=True, env={**os.environ, "PYTHONPATH": cwd})
+    assert run.returncode == 0, run.stderr[-2000:]
+    return json.loads(run.stdout)
+
+
+def test_the_recipes_losses_are_those_of_dfa10b9():
+    assert _recipe_losses(os.path.dirname(os.path.abspath(__file__))) == {
+        k: pytest.approx(v, rel=1e-5) for k, v in DFA10B9_LOSSES.items()}
+
+
+def test_every_counted_record_names_a_commit_with_todays_losses():
+    import reproduce
+
+    for path in sorted(glob.glob(os.path.join(reproduce.RESULTS_DIR, "runs", "*.json"))):
+        with open(path) as f:
+            commit = json.load(f)["commit"]
+        assert commit in reproduce.SAME_LOSSES, path  # a dirty one never is
+
+
+@pytest.mark.parametrize("commit", __import__("reproduce").SAME_LOSSES)
+def test_a_record_commit_gives_todays_losses(commit, tmp_path):
+    """What reproduce.SAME_LOSSES claims of each commit, checked on that commit's own code."""
+    import subprocess
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    files = ["tactile_wam.py", "attention.py", "proxy.py", "train.py"]
+    archive = subprocess.run(["git", "-C", here, "archive", commit, *files], capture_output=True)
+    if archive.returncode:
+        pytest.skip(f"commit {commit} is not in this clone's history")
+    subprocess.run(["tar", "-x", "-C", str(tmp_path)], input=archive.stdout, check=True)
+    assert _recipe_losses(str(tmp_path)) == {
+        k: pytest.approx(v, rel=1e-5) for k, v in DFA10B9_LOSSES.items()}
+
+
+# Sums and norms of the actions that sample() draws for blocks 1 and 2 (3 Euler steps,
+# generator seed 1) with the fixture's weights, at dfa10b9.
+DFA10B9_SAMPLES = {
+    "rgb": (15.642231861129403, 7.34393554324221,
+            15.114603377878666, 7.252106896548848),
+    "naive": (16.171040654182434, 7.3975657331075375,
+              16.434594485908747, 7.370436986262163),
+    "videoclean": (15.605975724756718, 7.3911647288099,
+                   15.269057862460613, 7.3435657078130125),
+    "full": (14.466650638729334, 7.460009234774075,
+             14.86102769523859, 7.410820728108368),
+    "force_only": (15.605975724756718, 7.3911647288099,
+                   15.269057862460613, 7.3435657078130125),
+    "bias_only": (14.466650638729334, 7.460009234774075,
+                  14.86102769523859, 7.410820728108368),
+    "no_videoclean": (14.55924828350544, 7.449860902128354,
+                      15.617350429296494, 7.408057927556232),
+}
 
 
 def _named_weights(model):
-    """Weights that depend on each parameter's name and shape only, not on module order."""
+    """Weights that depend on each parameter's name and shape only (RECIPE_LOSSES's)."""
     with torch.no_grad():
         for name, p in model.named_parameters():
             r = torch.randn(p.shape, generator=torch.Generator().manual_seed(zlib.crc32(
@@ -748,72 +825,21 @@ def _named_weights(model):
     return model
 
 
-def _golden_noise(cfg, b=2):
-    g = torch.Generator().manual_seed(0)
-    lat = (b, cfg.latent_channels, cfg.blocks * cfg.latents_per_block)
-    noise = {"level": torch.randint(0, cfg.train_levels, (b, cfg.blocks), generator=g),
-             "video": torch.randn(*lat, *cfg.latent_hw(cfg.image_size), generator=g),
-             "action": torch.randn(b, cfg.actions, cfg.action_dim, generator=g),
-             "tactile": torch.randn(*lat, *cfg.latent_hw(cfg.tactile_size), generator=g)}
-    return noise if cfg.parts.tactile else {k: v for k, v in noise.items() if k != "tactile"}
-
-
-# Made at commit e5ff1a1, before the core was rewritten: the loss terms of named weights on
-# example_batch() with _golden_noise(), then the sums of the actions that sample() draws for
-# blocks 1 and 2 (3 Euler steps, generator seed 1). Variants without the proxy loss logged an
-# unweighted proxy there; they no longer decode it.
-E5FF1A1 = {
-    "bias_only": (
-        {"loss": 3.9053843021392822, "video": 1.8238773345947266,
-         "tactile": 1.2389204502105713, "action": 0.8425864577293396},
-        (14.466652732342482, 14.861030884087086)),
-    "force_only": (
-        {"loss": 3.899364471435547, "video": 1.8263380527496338,
-         "tactile": 1.239494800567627, "action": 0.8335296511650085,
-         "proxy": 3.6608435038942844e-05},
-        (15.605977853760123, 15.269060727208853)),
-    "full": (
-        {"loss": 3.905386209487915, "video": 1.8238773345947266,
-         "tactile": 1.2389204502105713, "action": 0.8425864577293396,
-         "proxy": 3.661475420813076e-05},
-        (14.466652732342482, 14.861030884087086)),
-    "naive": (
-        {"loss": 3.8902595043182373, "video": 1.805992603302002,
-         "tactile": 1.2480087280273438, "action": 0.8362581729888916},
-        (16.171041142195463, 16.434599716216326)),
-    "no_videoclean": (
-        {"loss": 3.900561809539795, "video": 1.8051536083221436,
-         "tactile": 1.2474814653396606, "action": 0.8479250073432922,
-         "proxy": 3.658213245216757e-05},
-        (14.559250473976135, 15.617351680994034)),
-    "rgb": (
-        {"loss": 2.673602819442749, "video": 1.831883430480957,
-         "action": 0.8417193293571472},
-        (15.642233554273844, 15.114605961367488)),
-    "videoclean": (
-        {"loss": 3.899362564086914, "video": 1.8263380527496338,
-         "tactile": 1.239494800567627, "action": 0.8335296511650085},
-        (15.605977853760123, 15.269060727208853)),
-}
-
-
-@pytest.mark.parametrize("variant", sorted(E5FF1A1))
-def test_losses_and_samples_are_those_of_e5ff1a1(variant):
+@pytest.mark.parametrize("variant", sorted(DFA10B9_SAMPLES))
+def test_sampled_actions_are_those_of_dfa10b9(variant):
     cfg = Config.preset("tiny", variant=variant)
-    model = _named_weights(TactileWAM(cfg))
+    model = _named_weights(TactileWAM(cfg)).eval()
     batch = example_batch(cfg)
-    loss, logs = model.loss(batch, noise=_golden_noise(cfg))
-    want, sums = E5FF1A1[variant]
-    assert {"loss": loss.item(), **logs} == pytest.approx({**want, "loss": want["loss"]},
-                                                          rel=1e-5)
-    model.eval()
-    for block, total in zip((1, 2), sums):
+    got = []
+    for block in (1, 2):
         n = 1 + (block - 1) * cfg.frames_per_block
         obs = {"video": batch["video"][:, :n], "tactile": batch["tactile"][:, :n],
                "tactile_prev": batch["tactile_prev"], "state": batch["state"][:, block - 1],
                "text_tokens": batch["text_tokens"]}
-        out = model.sample(obs, block, steps=3, generator=torch.Generator().manual_seed(1))
-        assert out["action_normalized"].sum().item() == pytest.approx(total, rel=1e-5)
+        a = model.sample(obs, block, steps=3, generator=torch.Generator().manual_seed(1))
+        got += [a["action_normalized"].double().sum().item(),
+                a["action_normalized"].double().norm().item()]
+    assert got == pytest.approx(DFA10B9_SAMPLES[variant], abs=1e-6)
 
 
 @pytest.mark.parametrize("variant, digest", [
@@ -822,8 +848,9 @@ def test_losses_and_samples_are_those_of_e5ff1a1(variant):
 def test_checkpoint_keys_are_those_of_e5ff1a1(variant, digest):
     # SHA-1 of the state dict's names and shapes, in order, as the model of e5ff1a1 made them.
     sd = TactileWAM(Config.preset("tiny", variant=variant)).state_dict()
-    assert ("proxy_scale" in sd) == (variant == "full")  # the one key added since
-    text = ";".join(f"{k}:{tuple(v.shape)}" for k, v in sd.items() if k != "proxy_scale")
+    added = {"proxy_scale", "no_contact"} if variant == "full" else set()  # the keys since
+    assert added <= set(sd)
+    text = ";".join(f"{k}:{tuple(v.shape)}" for k, v in sd.items() if k not in added)
     assert hashlib.sha1(text.encode()).hexdigest() == digest
 
 
@@ -868,7 +895,7 @@ def test_vae_phi_term_is_phi_of_consecutive_frames_on_touch_clips_only(monkeypat
 
 
 def test_proxy_loss_is_on_phi_over_its_spread(monkeypatch):
-    cfg = Config.preset("tiny", proxy_normalized=True)
+    cfg = Config.preset("tiny")
     model = _perturb(TactileWAM(cfg))
     batch, noise = example_batch(cfg), _fixed_noise(model)
     batch.update(model.touch_targets(batch["tactile"], batch["tactile_prev"]))
@@ -883,39 +910,27 @@ def test_proxy_loss_is_on_phi_over_its_spread(monkeypatch):
     assert torch.equal(f_star, batch["tactile_proxy"] / scale)
     assert torch.allclose(f_hat * scale, raw_hat, rtol=1e-5, atol=1e-9)
     assert logs["proxy"] < raw["proxy"] and logs["video"] == raw["video"]
-    model.cfg.proxy_normalized = False  # the default: raw Phi, whatever the fitted spread
-    assert model.loss(batch, noise=noise)[1] == raw
 
 
-def test_gate_shows_touch_history_only_where_its_block_bias_is_positive():
-    cfg = Config.preset("tiny", variant="gated", blocks=3, latents_per_block=2,
-                        actions_per_block=8)
+def test_a_dropped_samples_touch_history_is_the_no_contact_token():
+    cfg = Config.preset("tiny")
     model = _perturb(TactileWAM(cfg))
-    bias = torch.tensor([[0.0, 1.0, 0.0], [0.5, 0.0, 2.0]])
-    # Latent 0 ends at anchor u_1, latents 1-2 at u_2, latents 3-4 at u_3.
-    assert model.touch_shown(bias, 5).tolist() == [[False, True, True, False, False],
-                                                   [True, False, False, True, True]]
-    keep = torch.tensor([True, False])
-    assert model.touch_shown(bias, 5, keep)[1].tolist() == [False] * 5
-    full = TactileWAM(Config.preset("tiny"))
-    assert full.touch_shown(bias, 5) is None  # no gate, no dropout: every latent shown
-    lat = torch.randn(2, cfg.latent_channels, 5, *full.cfg.latent_hw(cfg.tactile_size))
+    lat = torch.randn(2, cfg.latent_channels, 3, *cfg.latent_hw(cfg.tactile_size))
     layout = model.layout.select(model.layout.group == attn.TACTILE_HISTORY)
-    tokens = model.embed_tokens(layout, {"clean_tactile": lat,
-                                         "touch_shown": model.touch_shown(bias, 5)},
-                                torch.zeros(2, len(layout)))
-    per_latent = tokens.unflatten(1, (5, -1))  # (B, latents, tokens of a latent, D)
-    hidden = ~model.touch_shown(bias, 5)
-    assert torch.equal(per_latent[hidden], model.no_contact.expand_as(per_latent[hidden]))
-    shown = model.embed_tokens(layout, {"clean_tactile": lat}, torch.zeros(2, len(layout)))
-    assert torch.equal(per_latent[~hidden], shown.unflatten(1, (5, -1))[~hidden])
+    t = torch.zeros(2, len(layout))
+    shown = model.embed_tokens(layout, {"clean_tactile": lat}, t)
+    dropped = model.embed_tokens(layout, {"clean_tactile": lat,
+                                          "touch_keep": torch.tensor([True, False])}, t)
+    assert torch.equal(dropped[0], shown[0])
+    assert torch.equal(dropped[1], model.no_contact.expand_as(dropped[1]))
+    assert not hasattr(TactileWAM(Config.preset("tiny", "rgb")), "no_contact")
 
 
 def test_touch_dropout_draws_from_its_own_stream_and_trains_only():
     from train import draw_step, noise_streams
 
-    plain = TactileWAM(Config.preset("tiny"))
-    dropped = TactileWAM(Config.preset("tiny", touch_dropout=0.2))
+    plain = TactileWAM(Config.preset("tiny", touch_dropout=0.0, touch_warmup=0.0))
+    dropped = TactileWAM(Config.preset("tiny", touch_dropout=0.2, touch_warmup=0.0))
     a, b = noise_streams(0), noise_streams(0)
     for _ in range(3):  # every later step's draws too, not only the first
         (ia, na), (ib, nb) = draw_step(a, plain, 100, 512), draw_step(b, dropped, 100, 512)
@@ -923,7 +938,7 @@ def test_touch_dropout_draws_from_its_own_stream_and_trains_only():
         assert all(torch.equal(na[k], nb[k]) for k in na)
         assert 0.72 < nb["touch_keep"].float().mean() < 0.88  # P(keep) = 0.8
     assert "touch_keep" not in dropped.draw_noise(2, sampling=True)
-    cfg = Config.preset("tiny", variant="gated", touch_dropout=0.5)
+    cfg = Config.preset("tiny", touch_dropout=0.5)
     model = _perturb(TactileWAM(cfg))
     batch, noise = example_batch(cfg), _fixed_noise(model)
     noise["touch_keep"] = torch.tensor([False, False])
@@ -933,41 +948,8 @@ def test_touch_dropout_draws_from_its_own_stream_and_trains_only():
     model.train()
     assert model.loss(batch, noise=noise)[1] != model.loss(
         batch, noise={k: v for k, v in noise.items() if k != "touch_keep"})[1]
-    for bad in (dict(touch_dropout=1.0), dict(touch_dropout=0.1, variant="rgb"),
-                dict(variant="gated", bias_alpha=0.0), dict(touch_warmup=1.5),
-                dict(touch_warmup=0.5, variant="rgb")):
-        with pytest.raises(ValueError, match="touch_dropout|touch_warmup|gate"):
-            Config.preset("tiny", **bad)
-
-
-def test_future_touch_dropout_cuts_only_the_hidden_samples_actions_from_their_future_touch():
-    from train import draw_step, noise_streams
-
-    plain = TactileWAM(Config.preset("tiny", variant="camera_first"))
-    cut = TactileWAM(Config.preset("tiny", variant="camera_first", future_touch_dropout=0.5))
-    a, b = noise_streams(0), noise_streams(0)
-    for _ in range(3):  # its own stream: camera_first's draws stay put
-        (ia, na), (ib, nb) = draw_step(a, plain, 100, 512), draw_step(b, cut, 100, 512)
-        assert ia == ib and set(nb) - set(na) == {"future_keep"}
-        assert all(torch.equal(na[k], nb[k]) for k in na)
-        assert 0.44 < nb["future_keep"].float().mean() < 0.56
-    assert "future_keep" not in cut.draw_noise(2, sampling=True)
-    # Sample 0 hidden, sample 1 not: only sample 1's action velocities move with its future
-    # touch's noise (videoclean keeps the video from carrying it to the actions).
-    model = _perturb(cut)
-    batch, noise = example_batch(cut.cfg), _fixed_noise(model)
-    noise["future_keep"] = torch.tensor([False, True])
-    out = []
-    hook = model.action_head.register_forward_hook(lambda m, i, o: out.append(o.detach()))
-    for scale in (1.0, 3.0):
-        model.loss(batch, noise={**noise, "tactile": noise["tactile"] * scale})
-    hook.remove()
-    assert torch.equal(out[0][0], out[1][0]) and not torch.allclose(out[0][1], out[1][1])
-    model.eval()  # sampling and analyses always read the future touch
-    assert model.loss(batch, noise=noise)[1] == model.loss(
-        batch, noise={k: v for k, v in noise.items() if k != "future_keep"})[1]
-    for bad in (dict(future_touch_dropout=1.0), dict(future_touch_dropout=0.5, variant="rgb")):
-        with pytest.raises(ValueError, match="future_touch_dropout"):
+    for bad in (dict(touch_dropout=1.0), dict(touch_dropout=-0.1), dict(touch_warmup=1.5)):
+        with pytest.raises(ValueError, match="touch_dropout|touch_warmup"):
             Config.preset("tiny", **bad)
 
 
@@ -985,38 +967,6 @@ def test_touch_warmup_hides_all_touch_first_then_falls_linearly_to_touch_dropout
     assert 0.42 < keeps[1].float().mean() < 0.48 and 0.88 < keeps[2].float().mean() < 0.92
     assert not (keeps[1] & ~keeps[2]).any()  # a sample shown earlier stays shown
     assert hasattr(TactileWAM(Config.preset("tiny", touch_warmup=0.5)), "no_contact")
-
-
-@pytest.mark.parametrize("use_cache", [True, False])
-def test_gated_policy_does_not_see_touch_history_without_a_contact_change(use_cache):
-    # The gel before block 1 unchanged (tactile_prev = frame 0): b_1 = 0, so the gated model's
-    # actions must not depend on what the gel shows, while full's do.
-    actions = {}
-    for variant in ("gated", "full"):
-        cfg = Config.preset("tiny", variant=variant)
-        model = _perturb(TactileWAM(cfg)).eval()
-        batch = example_batch(cfg, seed=3)
-        for i in (0, 1):
-            gel = batch["tactile"][:, i : i + 1]
-            obs = {"video": batch["video"][:, :1], "tactile": gel, "tactile_prev": gel[:, 0],
-                   "state": batch["state"][:, 0], "text_tokens": batch["text_tokens"]}
-            noise = model.draw_noise(2, torch.Generator().manual_seed(5), sampling=True)
-            out = model.sample(obs, 1, steps=2, use_cache=use_cache, noise=noise)
-            assert out["bias"].eq(0).all()
-            actions[variant, i] = out["action_normalized"]
-    assert torch.equal(actions["gated", 0], actions["gated", 1])
-    assert not torch.allclose(actions["full", 0], actions["full", 1])
-
-
-def test_training_gates_the_history_as_touch_shown_says(monkeypatch):
-    cfg = Config.preset("tiny", variant="gated")
-    model = _perturb(TactileWAM(cfg))
-    batch, noise = example_batch(cfg, seed=3), _fixed_noise(model)
-    seen, embed = [], model.embed_tokens
-    monkeypatch.setattr(model, "embed_tokens", lambda l, i, t: seen.append(i) or embed(l, i, t))
-    model.loss(batch, noise=noise)
-    bias = model.touch_targets(batch["tactile"], batch["tactile_prev"])["touch_bias"]
-    assert torch.equal(seen[0]["touch_shown"], model.touch_shown(bias, 1 + (cfg.blocks - 1)))
 
 
 def test_dtype_is_fp32_where_the_cpu_lacks_native_bf16(monkeypatch):
@@ -1126,34 +1076,6 @@ def test_touch_bias_reaches_the_attention_logits(monkeypatch):
     masks.clear()
     plain.loss(batch, noise=_fixed_noise(model))
     assert set(masks[0].unique().tolist()) == {0.0, float("-inf")}
-
-
-def test_touch_offset_moves_only_action_to_touch_logits_by_its_head_and_learns(monkeypatch):
-    cfg = Config.preset("tiny", touch_offset=-2.0)
-    model = _perturb(TactileWAM(cfg))
-    with torch.no_grad():
-        model.touch_offset.copy_(torch.tensor([-1.0, -2.0, -3.0, -4.0]))
-    plain = TactileWAM(Config.preset("tiny"))
-    plain.load_state_dict(model.state_dict(), strict=False)
-    batch, masks = example_batch(cfg), _record_masks(monkeypatch)
-    loss = model.loss(batch, noise=_fixed_noise(model))[0]
-    plain.loss(batch, noise=_fixed_noise(model))
-    lay, allowed = model.layout, model.allowed
-    with_offset, without = masks[0], masks[cfg.depth]  # (B, H, N, N), (B, 1, N, N)
-    assert with_offset.shape[1] == cfg.heads and without.shape[1] == 1
-    touch_k = (lay.group == attn.TACTILE_HISTORY) | (lay.group == attn.FUTURE_TACTILE)
-    hit = (lay.group == attn.ACTION)[:, None] & touch_k[None, :] & allowed
-    assert hit.sum() > 0 and (hit.any(1) == (lay.group == attn.ACTION)).all()
-    diff = (with_offset - without).nan_to_num(0.0)  # -inf - -inf where masked
-    for h in range(cfg.heads):
-        assert torch.equal(diff[:, h][:, hit], torch.full_like(diff[:, h][:, hit], -1.0 - h))
-        assert (diff[:, h][:, ~hit] == 0).all()
-    assert torch.equal(with_offset.isinf(), without.isinf().expand_as(with_offset))
-    loss.backward()
-    assert model.touch_offset.grad.abs().min() > 0  # learned, each head
-    for bad in (dict(touch_offset=1.0), dict(touch_offset=-1.0, variant="rgb")):
-        with pytest.raises(ValueError, match="touch_offset"):
-            Config.preset("tiny", **bad)
 
 
 def test_tiny_model_overfits_one_batch():

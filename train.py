@@ -780,7 +780,7 @@ def main(argv=None):
         getattr(model, key).copy_(torch.as_tensor(value, dtype=torch.float32))
     data = Windows(episodes, cfg, stats, cfg.text_len)
     data.encode_all(model)
-    if cfg.parts.proxy_loss and cfg.proxy_normalized:  # the paper is silent on Phi's scale
+    if cfg.parts.proxy_loss:  # the paper is silent on Phi's scale
         valid = data.frame_valid()[:, 1:]  # transitions into frames past the end are Phi = 0
         f_star = data.precomputed["tactile_proxy"].flatten(1, 2)[valid]
         model.proxy_scale.copy_(proxy_spread(f_star))
