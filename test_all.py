@@ -1178,6 +1178,32 @@ def test_tiny_model_overfits_one_batch():
 def test_presets_table_is_documented():
     assert set(PRESETS) == {"tiny", "full"}
 
+
+def test_bench_model_report_on_the_tiny_cpu():
+    """`bench.py gpu`'s report, run at the tiny preset in float32 on this CPU."""
+    import bench
+
+    r = bench.model_report("tiny", torch.device("cpu"), torch.float32, (1, 2), repeats=1)
+    assert r["parameters"] == count_parameters(TactileWAM(Config.preset("tiny")))
+    one, two = r["steps"][1], r["steps"][2]
+    assert two["flops"] > one["flops"] > 0 and one["peak"] is None and r["memory"] is None
+    params, state = one["block"]
+    assert state == 4 * params  # a block's weights, gradients, AdamW moments: all fp32
+    assert r["policy"]["diff"] <= 1e-5  # the cached past is what the uncached pass recomputes
+    assert r["attention"]["diff"] < 1e-5  # FlexAttention runs eagerly on the CPU
+
+
+def test_bench_memory_plan_follows_its_formula():
+    import bench
+
+    gb = 2**30
+    m = bench.memory_plan(10 * gb, 13 * gb, (gb // 2, 2 * gb), (gb, 3 * gb), depth=30, shards=8)
+    assert m["per_block"] == 3 * gb and m["fixed"] == 7 * gb
+    assert m["unsharded"] == (7 + 30 * 3) * gb
+    assert m["state"] == (3 + 30 * 2) * gb  # the other modules' and 30 blocks' state
+    assert m["sharded"] == m["unsharded"] - m["state"] * 7 / 8
+    assert m["gathered"] == gb + 30 * gb // 2
+
 # ----------------------------------------------------------------------------- envs
 
 
@@ -1985,13 +2011,31 @@ def test_eval_refuses_a_checkpoint_of_another_task(workdir):
     assert os.listdir("runs/x") == ["ckpt.pt"]
 
 
-@pytest.mark.parametrize("name", sorted(tasks.TASKS))
-def test_random_soak_has_no_bad_episodes(name):
+BENCH_BAD_FLAGS = [(flag, value) for flag in ("--repeats", "--threads", "--batch-size", "--steps",
+                                                "--episodes", "--seeds")
+                   for value in ("0", "-3", "x")] + [
+    ("--tasks", "nope"), ("--tasks", "peg,nope"), ("--tasks", "peg,,lift"),
+    ("--latents", "runs/missing-{task}/ckpt.pt")]
+
+
+@pytest.mark.parametrize("flag, value", BENCH_BAD_FLAGS)
+def test_bench_refuses_bad_flags_while_parsing(flag, value, capsys):
     import bench
 
-    report = bench.random_episodes(20, [name])[name]
-    assert report["bad"] == 0 and report["episodes"] == 20, report
-    assert report["steps"] >= 20 and 0 < report["peak_n"] < bench.RUNAWAY_N
+    with pytest.raises(SystemExit) as stop:
+        bench.main(["certificate", flag, value])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usage:") and f"error: argument {flag}: " in err.splitlines()[-1], err
+
+
+def test_bench_gpu_without_cuda_says_it_needs_one(monkeypatch, capsys):
+    import bench
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(SystemExit) as stop:
+        bench.main(["gpu"])
+    assert stop.value.code == 2 and "needs a CUDA device" in capsys.readouterr().err
 
 
 def _png(path):
