@@ -1,7 +1,6 @@
 """Speeds and what the observations reveal: prints medians and shares, asserts nothing.
 
-    python bench.py                            # = model: the tiny preset on this CPU: train
-    python bench.py model [--batch-size 8]     #   step, policy call, flex against SDPA
+    python bench.py [model] [--batch-size 8]   # tiny preset, CPU: train step, policy, attention
     python bench.py gpu                        # the same, full preset, bf16, one CUDA GPU,
                                                #   with the memory of 30 blocks, 8-way sharded
     python bench.py env-speed [--steps 300]    # control steps/s, tiny and 320x160
@@ -152,10 +151,10 @@ def attention_stats(mask, cfg, device, dtype, repeats: int) -> dict:
 
 def model_report(preset: str, device, dtype, depths=None, batch_size: int = 1,
                  repeats: int = 10) -> dict:
-    """Prints and returns: the training step (grad_checkpoint on) at each of `depths` (default:
-    the preset's) until one runs out of memory, on CUDA the memory at the preset's depth from
-    depths 1 and 2, and the policy call and attention backends at the preset's depth."""
-    cfg = Config.preset(preset, grad_checkpoint=True)
+    """Prints and returns: the training step (grad_checkpoint on CUDA, as train.py's) at each of
+    `depths` (default: the preset's) until one runs out of memory, on CUDA the memory at the
+    preset's depth from depths 1 and 2; the policy call and attention at the preset's depth."""
+    cfg = Config.preset(preset, grad_checkpoint=device.type == "cuda")
     amp = torch.autocast(device.type, dtype=dtype, enabled=dtype != torch.float32)
     with torch.device("meta"):
         meta = TactileWAM(cfg)  # its index tables and mask stay real
@@ -168,8 +167,8 @@ def model_report(preset: str, device, dtype, depths=None, batch_size: int = 1,
           f"{n}^3 matmul runs at {peak / 1e9:,.0f} GFLOP/s (the peak)", flush=True)
     for depth in depths or (cfg.depth,):
         try:
-            s = step_stats(Config.preset(preset, grad_checkpoint=True, depth=depth), device,
-                           amp, batch_size, repeats)
+            s = step_stats(Config.preset(preset, grad_checkpoint=cfg.grad_checkpoint,
+                                         depth=depth), device, amp, batch_size, repeats)
         except torch.cuda.OutOfMemoryError:
             print(f"train step, depth {depth}: out of memory")
             break
@@ -410,7 +409,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("command", nargs="?", default="model",
                    choices=("model", "gpu", "env-speed", "certificate"))
     p.add_argument("--repeats", type=cli.positive_int, default=10, help="model, gpu: timed calls")
-    p.add_argument("--threads", type=cli.positive_int, default=1, help="torch threads on the CPU")
+    p.add_argument("--threads", type=cli.positive_int, default=torch.get_num_threads(),
+                   help="torch threads (default: torch's, %(default)s)")
     p.add_argument("--batch-size", type=cli.positive_int, default=8, help="model: training batch")
     p.add_argument("--steps", type=cli.positive_int, default=300, help="env-speed")
     p.add_argument("--tasks", type=cli.comma_list(cli.one_of(TASKS, "task"), "task"),
