@@ -12,6 +12,7 @@ Figures for the whole default run (wall time, peak memory) come from timing the 
 """
 
 import argparse
+import functools
 import gc
 import os
 import statistics
@@ -24,7 +25,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 import cli
 import envs
-from attention import attend
+from attention import attend, logit_mask
 from tactile_wam import Config, TactileWAM
 from tasks import TASKS, make
 from train import count_parameters, example_batch, load_checkpoint, model_from_checkpoint
@@ -126,9 +127,12 @@ def policy_stats(cfg, device, amp, repeats: int) -> dict:
            "text_tokens": batch["text_tokens"]}
     noise = model.draw_noise(1, torch.Generator().manual_seed(0), sampling=True)
 
+    from test_all import uncached_sample  # the reference the cache is tested against
+
     def call(use_cache: bool):
         with amp:
-            return model.sample(obs, block, use_cache=use_cache, noise=noise)["action"]
+            sample = model.sample if use_cache else functools.partial(uncached_sample, model)
+            return sample(obs, block, noise=noise)["action"]
 
     return dict(block=block, cached_ms=median_ms(lambda: call(True), repeats, device),
                 plain_ms=median_ms(lambda: call(False), repeats, device),
@@ -194,7 +198,8 @@ def model_report(preset: str, device, dtype, depths=None, batch_size: int = 1,
     p = r["policy"] = policy_stats(cfg, device, amp, repeats)
     print(f"policy call, block {p['block']}, batch 1, depth {d}: cached {p['cached_ms']:.1f} ms, "
           f"uncached {p['plain_ms']:.1f} ms; actions differ by at most {p['diff']:.1e}")
-    a = r["attention"] = attention_stats(meta.mask, cfg, device, dtype, repeats)
+    mask = logit_mask(meta.layout, meta.allowed)  # M^causal + M^vc, no bias
+    a = r["attention"] = attention_stats(mask, cfg, device, dtype, repeats)
     print(f"attention on the training mask, batch 1: flex (uncompiled) {a['ms']['flex']:.2f} ms, "
           f"sdpa {a['ms']['sdpa']:.2f} ms; outputs differ by at most {a['diff']:.1e}")
     return r

@@ -768,7 +768,7 @@ class TactileWAM(WanDiT):
                                 touch["tactile_proxy"] / self.proxy_scale, valid)
 
     @torch.no_grad()
-    def sample(self, obs: dict, block: int = 1, steps: int | None = None, use_cache: bool = True,
+    def sample(self, obs: dict, block: int = 1, steps: int | None = None,
                generator: torch.Generator | None = None, noise: dict | None = None) -> dict:
         """Predict block `block` (1..C) from the clean past: the prefill of the past's cache,
         then Euler steps on the flow ODE.
@@ -776,22 +776,18 @@ class TactileWAM(WanDiT):
         obs: video, tactile uint8 (B, 1 + (block - 1) 4 L, 3, H, W) observed in this window,
         tactile_prev (B, 3, Ht, Wt), state (B, D_a) normalised, text_tokens (B, text_len).
         Returns latents video, tactile (B, z, L, h, w), actions action_normalized and action
-        (B, K, D_a), and the block's touch bias (B,). use_cache=False recomputes the past."""
+        (B, K, D_a), and the block's touch bias (B,)."""
         layout, allowed, rope = self.sampling_sequence(block)
         past, bias = self.observed_past(obs, block)
         mask = attn.logit_mask(layout, allowed, bias if self.cfg.parts.touch_bias else None)
         b, n = bias.shape[0], int(layout.clean.sum())  # the first n tokens are the clean past
         text_kv = self.text_keys_values(obs["text_tokens"].to(self.device))
+        caches = self.prefill(layout.select(slice(None, n)), past, text_kv, rope[:, :n],
+                              mask[:, :, :n, :n])
         x = {k: v.to(self.device) for k, v in
              (noise or self.draw_noise(b, generator, sampling=True)).items()}
-        state = obs["state"].to(self.device)[:, None]
-        if use_cache:
-            caches = self.prefill(layout.select(slice(None, n)), past, text_kv, rope[:, :n],
-                                  mask[:, :, :n, :n])
-            x = self.euler_loop(layout.select(slice(n, None)), x, state, text_kv, rope[:, n:],
-                                mask[:, :, n:], steps, caches)
-        else:
-            x = self.euler_loop(layout, x, state, text_kv, rope, mask, steps, past=past)
+        x = self.euler_loop(layout.select(slice(n, None)), x, obs["state"].to(self.device),
+                            text_kv, rope[:, n:], mask[:, :, n:], steps, caches)
         return {"video": x["video"], "tactile": x.get("tactile"),
                 "action_normalized": x["action"], "bias": bias[:, block - 1],
                 "action": unnormalize(x["action"], self.action_q01, self.action_q99)}
@@ -828,19 +824,17 @@ class TactileWAM(WanDiT):
         return self.run_blocks(self.embed_tokens(layout, past, zeros), zeros, text_kv, rope,
                                mask)[2]
 
-    def euler_loop(self, layout, x: dict, state, text_kv, rope, mask, steps, caches=None,
-                   past=None) -> dict:
-        """Euler steps of dx/ds = v from s = 1 to 0 on the noisy block, every step at one level
-        for its video, touch and actions; `past`: recompute the clean past instead of caches."""
+    def euler_loop(self, layout, x: dict, state, text_kv, rope, mask, steps, caches) -> dict:
+        """Euler steps of dx/ds = v from s = 1 to 0 on the noisy block (video, touch, actions
+        at one level), its state (B, D_a) as conditioning, the past read from `caches`."""
         sigmas = self.schedule.inference_sigmas(steps or self.cfg.sample_steps).tolist()
         for s, s_next in zip(sigmas[:-1], sigmas[1:]):
             level = torch.full((state.shape[0], self.cfg.blocks), s * self.cfg.train_levels,
                                device=self.device)
-            noisy = {**x, "state": state, **(past or {})}  # video, action and touch at level s
-            v = self.denoise(layout, noisy, layout.levels(level), text_kv, rope, mask, caches)
+            v = self.denoise(layout, {**x, "state": state[:, None]}, layout.levels(level),
+                             text_kv, rope, mask, caches)
             x = {k: euler_step(x[k], v[k], s, s_next) for k in x}
         return x
-
 
 def total_loss(losses: dict, cfg: Config) -> tuple:
     """eq:total_loss: L_video + L_action + lambda_tau L_tau + lambda_proxy L_proxy -> (the loss,

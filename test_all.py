@@ -553,6 +553,29 @@ def test_earlier_blocks_do_not_see_the_last_block():
         assert not torch.equal(a[key][-1], b[key][-1])
 
 
+@torch.no_grad()
+def uncached_sample(model, obs, block, steps=None, noise=None, generator=None):
+    """TactileWAM.sample without its cache: every Euler step recomputes the clean past with the
+    noisy block in one sequence (the reference the cache must equal; bench.py times it)."""
+    layout, allowed, rope = model.sampling_sequence(block)
+    past, bias = model.observed_past(obs, block)
+    mask = attn.logit_mask(layout, allowed, bias if model.cfg.parts.touch_bias else None)
+    dev = model.device
+    text_kv = model.text_keys_values(obs["text_tokens"].to(dev))
+    x = {k: v.to(dev) for k, v in
+         (noise or model.draw_noise(bias.shape[0], generator, sampling=True)).items()}
+    state = obs["state"].to(dev)[:, None]
+    sigmas = model.schedule.inference_sigmas(steps or model.cfg.sample_steps).tolist()
+    for s, s_next in zip(sigmas[:-1], sigmas[1:]):
+        level = torch.full((state.shape[0], model.cfg.blocks), s * model.cfg.train_levels,
+                           device=dev)
+        v = model.denoise(layout, {**past, **x, "state": state}, layout.levels(level), text_kv,
+                          rope, mask)
+        x = {k: euler_step(x[k], v[k], s, s_next) for k in x}
+    return {"video": x["video"], "tactile": x.get("tactile"), "action_normalized": x["action"],
+            "action": unnormalize(x["action"], model.action_q01, model.action_q99)}
+
+
 def test_cached_sampling_equals_recomputing_the_past():
     torch.manual_seed(3)
     cfg = Config.preset("tiny")
@@ -565,8 +588,8 @@ def test_cached_sampling_equals_recomputing_the_past():
         obs = {"video": batch["video"][:, :n], "tactile": batch["tactile"][:, :n],
                "tactile_prev": batch["tactile_prev"], "state": batch["state"][:, block - 1],
                "text_tokens": batch["text_tokens"]}
-        out = [model.sample(obs, block, steps=3, use_cache=cache,
-                            generator=torch.Generator().manual_seed(0)) for cache in (True, False)]
+        out = [f(model, obs, block, steps=3, generator=torch.Generator().manual_seed(0))
+               for f in (TactileWAM.sample, uncached_sample)]
         for key in ("video", "tactile", "action"):
             torch.testing.assert_close(out[0][key], out[1][key], atol=1e-5, rtol=1e-5)
         assert out[0]["action"].shape == (2, cfg.actions_per_block, cfg.action_dim)
