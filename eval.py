@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+import cli
 import plots
 from proxy import phi
 from tactile_wam import normalize
@@ -38,22 +39,19 @@ REFERENCE_SIZE = (32, 64)  # camera and touch pixels of the reference policies' 
 
 
 def main(argv=None):
-    args = parse_args(argv)
+    args, model, ckpt_path = setup(argv)
+    if args.policy == "model" and model is None:
+        print(f"no checkpoint trained on {args.task!r} under {RUN_DIR}/: run\n"
+              f"    python train.py --tiny --tasks {args.task}\n"
+              f"or pass --ckpt PATH (or --policy expert|blind|random)", file=sys.stderr)
+        return 1
     # Batched calls of a few trials are overhead-bound: a process per core beats threads.
     torch.set_num_threads(1)
     seed_base = VALIDATION_SEED_BASE if args.validation else EVAL_SEED_BASE
 
-    # The checkpoint and its model (the reference policies read the simulator instead).
-    model, out_dir, size, name = None, RUN_DIR, REFERENCE_SIZE, args.policy
-    if args.policy == "model":
-        ckpt_path = args.ckpt or newest_checkpoint(args.task)
-        if ckpt_path is None or not os.path.exists(ckpt_path):
-            print(f"no checkpoint trained on {args.task!r} under {RUN_DIR}/: run\n"
-                  f"    python train.py --tiny --tasks {args.task}\n"
-                  f"or pass --ckpt PATH (or --policy expert|blind|random)", file=sys.stderr)
-            return 1
-        seeds = [seed_base + i for i in range(args.trials)]
-        model = load_model(ckpt_path, args.task, args.weights, seeds)
+    # The checkpoint's model (the reference policies read the simulator instead).
+    out_dir, size, name = RUN_DIR, REFERENCE_SIZE, args.policy
+    if model is not None:
         out_dir, size, name = os.path.dirname(ckpt_path), model.cfg.image_size, args.weights
     suffix = (f"{args.task}-{name}{'-dim' if args.dim else ''}"
               f"{f'-x{args.execute}' if args.execute else ''}"
@@ -86,29 +84,34 @@ def main(argv=None):
     return 0
 
 
-def parse_args(argv=None):
+def parser() -> argparse.ArgumentParser:
+    """eval.py's flags, each value checked as it is parsed (cli.py)."""
+    from tasks import TASKS
+
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--task", default="peg")
+    p.add_argument("--task", default="peg", type=cli.one_of(TASKS, "task"))
     p.add_argument("--policy", default="model", choices=["model", "expert", "blind", "random"],
                    help="blind: the expert with nominal values for what only touch reveals")
-    p.add_argument("--ckpt", help="default: the newest runs/*/ckpt.pt trained on --task")
-    p.add_argument("--trials", type=int, default=50)
+    p.add_argument("--ckpt", type=cli.existing_path,
+                   help="default: the newest runs/*/ckpt.pt trained on --task")
+    p.add_argument("--trials", type=cli.positive_int, default=50)
     p.add_argument("--dim", action="store_true", help="dim light and camera noise")
-    p.add_argument("--execute", type=int,
+    p.add_argument("--execute", type=cli.positive_int,
                    help="actions executed per chunk before replanning (default: the preset's)")
-    p.add_argument("--steps", type=int, help="Euler steps per block (default: the preset's)")
-    p.add_argument("--noise-scale", type=float, default=1.0,
+    p.add_argument("--steps", type=cli.positive_int,
+                   help="Euler steps per block (default: the preset's)")
+    p.add_argument("--noise-scale", type=cli.number(float, 0), default=1.0,
                    help="times the sampler's initial noise (0: deterministic); 1 won on the "
                         "validation seeds (README)")
     p.add_argument("--weights", default=DEFAULT_WEIGHTS, choices=["raw", "ema"],
                    help="raw weights or their EMA; raw won on the validation seeds (README)")
     p.add_argument("--out", help="JSON path (default: beside the checkpoint, or runs/)")
     p.add_argument("--no-video", action="store_true")
-    p.add_argument("--parallel", type=int, default=50,
+    p.add_argument("--parallel", type=cli.positive_int, default=50,
                    help="environments run in lockstep, one batched model call per step, "
                         "shared by the workers (at least one each); every trial's outcome is "
                         "the same at any value")
-    p.add_argument("--workers", type=int, default=len(os.sched_getaffinity(0)),
+    p.add_argument("--workers", type=cli.positive_int, default=len(os.sched_getaffinity(0)),
                    help="processes of one thread each, the trials dealt out between them "
                         "(default: one per core); outcomes are the same at any value")
     p.add_argument("--touch", default="observed", choices=TOUCH_INPUTS,
@@ -117,19 +120,33 @@ def parse_args(argv=None):
                         "resting gel")
     p.add_argument("--validation", action="store_true",
                    help=f"seeds {VALIDATION_SEED_BASE} + i instead of the evaluation seeds")
-    args = p.parse_args(argv)
-    from tasks import TASKS
+    return p
 
-    if args.task not in TASKS:
-        raise ValueError(f"--task {args.task!r} is unknown; valid tasks: "
-                         f"{', '.join(sorted(TASKS))}")
+
+def setup(argv=None) -> tuple:
+    """The flags and the model they ask for, checked before any trial runs: (args, model,
+    checkpoint path), model and path None for a reference policy or where no checkpoint was
+    found. A bad value or a checkpoint that cannot be used is answered as argparse answers a
+    bad flag: usage, one line, exit status 2."""
+    p = parser()
+    args = p.parse_args(argv)
     if args.touch != "observed" and args.policy != "model":
-        raise ValueError(f"--touch {args.touch} ablates a model's input; --policy "
-                         f"{args.policy} reads the simulator, not touch images")
-    if args.workers < 1 or args.parallel < 1:
-        raise ValueError(f"--workers and --parallel must be >= 1, got {args.workers} and "
-                         f"{args.parallel}")
-    return args
+        p.error(f"argument --touch: {args.touch} ablates a model's input; --policy "
+                f"{args.policy} reads the simulator, not touch images")
+    path = (args.ckpt or newest_checkpoint(args.task)) if args.policy == "model" else None
+    if path is None:
+        return args, None, None
+    seeds = [(VALIDATION_SEED_BASE if args.validation else EVAL_SEED_BASE) + i
+             for i in range(args.trials)]
+    try:
+        model = load_model(path, args.task, args.weights, seeds)
+    except ValueError as err:  # truncated, of another task, or trained on these seeds
+        cli.refuse(p, err)
+    chunk = model.cfg.actions_per_block
+    if args.execute and args.execute > chunk:
+        p.error(f"argument --execute: expected an integer in [1, {chunk}] (the actions per "
+                f"chunk of {path}), got {args.execute}")
+    return args, model, path
 
 # ----------------------------------------------------------------------------- checkpoint
 

@@ -224,17 +224,19 @@ def attention_mask(cells: dict, path: str, title: str = "", size_px=(760, 760),
 
 
 def main(argv=None) -> str:
+    import torch
+
+    import cli
+    from tactile_wam import PRESETS, VARIANTS, Config, TactileWAM
+
     p = argparse.ArgumentParser(description="Figures drawn from the code alone, no run needed.")
     figures = p.add_subparsers(dest="figure", required=True)
     mask = figures.add_parser("mask", help="a preset's attention mask: token groups labelled, "
                               "the cells of the touch-aware bias marked")
-    mask.add_argument("--preset", default="tiny")
-    mask.add_argument("--variant", default="full")
+    mask.add_argument("--preset", default="tiny", type=cli.one_of(PRESETS, "preset"))
+    mask.add_argument("--variant", default="full", type=cli.one_of(VARIANTS, "variant"))
     mask.add_argument("--out", help="default: results/attention-mask-<preset>[-<variant>].png")
     args = p.parse_args(argv)
-    import torch
-
-    from tactile_wam import Config, TactileWAM
 
     with torch.device("meta"):  # the weights stay unallocated; the mask and layout are real
         model = TactileWAM(Config.preset(args.preset, variant=args.variant))

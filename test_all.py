@@ -827,15 +827,6 @@ def test_checkpoint_keys_are_those_of_e5ff1a1(variant, digest):
     assert hashlib.sha1(text.encode()).hexdigest() == digest
 
 
-def test_a_checkpoint_without_proxy_scale_loads_with_the_raw_phi_it_trained_on():
-    import train
-
-    cfg = Config.preset("tiny")
-    sd = {k: v for k, v in TactileWAM(cfg).state_dict().items() if k != "proxy_scale"}
-    model = train.model_from_checkpoint({"config": dataclasses.asdict(cfg), "model": sd})
-    assert torch.equal(model.proxy_scale, torch.ones(6))
-
-
 def test_proxy_spread_is_the_std_of_each_of_phis_numbers():
     import train
 
@@ -1524,7 +1515,7 @@ def test_eval_and_model_from_checkpoint_default_to_the_same_weights():
     import train
 
     default = inspect.signature(train.model_from_checkpoint).parameters["weights"].default
-    assert evaluate.parse_args([]).weights == default == train.DEFAULT_WEIGHTS == "raw"
+    assert evaluate.parser().parse_args([]).weights == default == train.DEFAULT_WEIGHTS == "raw"
 
 
 def test_paired_ablations_draw_the_same_batches_and_noise():
@@ -1546,11 +1537,16 @@ def test_paired_ablations_draw_the_same_batches_and_noise():
 def test_full_preset_refuses_a_random_vae(capsys):
     import train
 
-    with pytest.raises(SystemExit):
-        train.parse_args(["--full"])
-    err = capsys.readouterr().err
-    assert "--vae PATH" in err and "--vae-steps N" in err
-    assert train.parse_args(["--full", "--vae-steps", "10"]).batch_size == 8  # App. B
+    assert "--vae PATH" in _refused(train.setup, ["--full"], capsys)
+    assert train.setup(["--full", "--vae-steps", "10"])[0].batch_size == 8  # App. B
+
+
+def test_the_default_tiny_vae_keeps_its_cache_name():
+    import train
+
+    args, cfg, _, _ = train.setup(["--tiny"])
+    # The name of the cache before vae_phi joined every key (envs.VERSION 5): it is kept.
+    assert train.vae_path(args, cfg) == os.path.join("data", "vae-tiny-ea69118178.pt")
 
 
 def _wan_ti2v_5b_shapes() -> dict:
@@ -1638,9 +1634,10 @@ def test_init_from_a_run_starts_from_its_backbone_and_its_vae_only(workdir, caps
     key = next(k for k in ckpt["model"] if k.startswith("vae."))
     ckpt["model"][key] = ckpt["model"][key] + 1
     torch.save(ckpt, "other-vae.pt")
-    with pytest.raises(ValueError, match="--init-from other-vae.pt: its VAE is not this run's"):
-        train.main(TRAIN_SMALL + ["--steps", "1", "--variant", "naive", "--name", "refused",
-                                  "--init-from", "other-vae.pt"])
+    err = _refused(train.main, TRAIN_SMALL + ["--steps", "1", "--variant", "naive", "--name",
+                                              "refused", "--init-from", "other-vae.pt"], capsys)
+    assert "--init-from other-vae.pt: its VAE is not this run's" in err
+    assert not os.path.exists("runs/refused")
 
 
 def test_policy_window_ends_now_and_keeps_the_past():
@@ -1956,32 +1953,129 @@ def test_demo_of_another_task_or_size_is_refused(workdir):
         train.demos("peg", 1, 0, (64, 128))
 
 
-def test_unknown_names_and_bad_overrides_fail_before_anything_is_written(workdir):
+def _bad_numbers(flags, values):
+    return [([flag, value], flag) for flag in flags for value in values]
+
+
+# (argv, what the error line names); each is refused before anything is collected or written.
+TRAIN_BAD = [
+    *_bad_numbers(("--steps", "--episodes", "--batch-size", "--stop-after", "--ckpt-every",
+                   "--log-every", "--threads"), ("0", "-3", "x", "2.5")),
+    *_bad_numbers(("--seed", "--vae-steps"), ("-1", "x")),
+    *_bad_numbers(("--lr",), ("0", "-1e-3", "x", "nan")),
+    *_bad_numbers(("--vae-phi",), ("-1", "x")),
+    (["--vae-steps", "0"], "--vae-steps N"),  # a random VAE, frozen
+    (["--tasks", "peg,pge"], "unknown task 'pge'"), (["--tasks", "peg,"], "--tasks"),
+    (["--variant", "nope"], "unknown variant 'nope'"), (["--dtype", "half"], "--dtype"),
+    (["--device", "tpu"], "--device"), (["--tiny", "--full"], "--full"),
+    (["--vae", "missing.pt"], "--vae"), (["--init-from", "missing.pt"], "--init-from"),
+    (["--set", "nope=1"], "--set"), (["--set", "dim"], "--set"),
+    (["--set", "lambda_tactile=abc"], "lambda_tactile=abc: expected float"),
+    (["--set", "dim=abc"], "dim=abc: expected int (the default is 3072), got 'abc'"),
+    (["--set", "image_size=5"], "expected tuple of 2 ints"), (["--set", "heads=True"], "--set"),
+    (["--set", "variant=rgb"], "set by --variant"),
+    (["--set", "execute=99"], "--set: execute=99: execute must be in 1..4"),  # Config's check
+    (["--name", "cut", "--resume"], "checkpoint runs/cut/ckpt.pt is truncated or corrupt"),
+    (["--init-from", "cut.pt"], "cut.pt is truncated or corrupt"),
+]
+
+
+def _refused(command, argv, capsys) -> str:
+    """command(argv) answers as argparse does a bad flag: exit status 2; returns its stderr's
+    error line."""
+    capsys.readouterr()  # what earlier commands wrote
+    with pytest.raises(SystemExit) as exit:
+        command(argv)
+    err = capsys.readouterr().err
+    assert exit.value.code == 2, (argv, err)
+    assert err.startswith("usage:") and len(err.splitlines()[-1]) < 1000, (argv, err)
+    return err.splitlines()[-1]
+
+
+def test_train_refuses_bad_flags_before_any_work(workdir, capsys):
+    import train
+
+    os.makedirs("runs/cut")
+    for path in ("runs/cut/ckpt.pt", "cut.pt"):
+        with open(path, "wb") as f:
+            f.write(b"half a checkpoint")
+    for argv, names in TRAIN_BAD:
+        assert names in _refused(train.setup, ["--tiny", *argv], capsys), argv
+    assert sorted(os.listdir()) == ["cut.pt", "runs"] and os.listdir("runs") == ["cut"]
+    assert train.config_overrides(["lambda_proxy=1", "image_size=(64, 128)", "attention=flex"]) \
+        == {"lambda_proxy": 1.0, "image_size": (64, 128), "attention": "flex"}
+    with pytest.raises(ValueError, match="execute must be in 1..4"):  # a library caller's
+        Config.preset("tiny", **train.config_overrides(["execute=99"]))
+
+
+def test_eval_refuses_bad_flags_before_any_trial(workdir, capsys):
     import eval as evaluate
     import train
 
-    for argv, message in ((["--tasks", "peg,pge"], r"unknown task\(s\) \['pge'\]"),
-                          (["--variant", "nope"], "--variant 'nope' is unknown"),
-                          (["--set", "dim=abc"], "dim=abc: expected int.*3072.*'abc'"),
-                          (["--set", "image_size=5"], r"expected tuple of 2 ints.*got 5"),
-                          (["--set", "heads=True"], "expected int"),
-                          (["--set", "variant=rgb"], "set by --variant")):
-        with pytest.raises(ValueError, match=message):
-            train.main(TRAIN_SMALL + argv)
-    with pytest.raises(ValueError, match="--task 'pge' is unknown; valid tasks: lift"):
-        evaluate.main(["--task", "pge"])
-    assert not os.listdir(workdir)  # no runs/ or data/ folder
-    assert train.config_overrides(["lambda_proxy=1", "image_size=(64, 128)", "attention=flex"]) \
-        == {"lambda_proxy": 1.0, "image_size": (64, 128), "attention": "flex"}
+    cfg = Config.preset("tiny")
+    ckpt = {"model": TactileWAM(cfg).state_dict(), "config": dataclasses.asdict(cfg),
+            "tasks": ["peg"], "train_seeds": [evaluate.EVAL_SEED_BASE + 3], "step": 1}
+    train.save_atomic(ckpt, "runs/peg/ckpt.pt")
+    with open("cut.pt", "wb") as f:
+        f.write(b"half a checkpoint")
+    peg = ["--ckpt", "runs/peg/ckpt.pt"]
+    table = [
+        *_bad_numbers(("--trials", "--execute", "--steps", "--parallel", "--workers"),
+                      ("0", "-3", "x", "2.5")),
+        *_bad_numbers(("--noise-scale",), ("-1", "x", "nan")),
+        (["--task", "pge"], "unknown task 'pge'"), (["--policy", "nope"], "--policy"),
+        (["--weights", "best"], "--weights"), (["--touch", "none"], "--touch"),
+        (["--policy", "expert", "--touch", "rest"], "--touch"),
+        (["--ckpt", "missing.pt"], "--ckpt: no such file or folder: 'missing.pt'"),
+        (["--ckpt", "cut.pt"], "checkpoint cut.pt is truncated or corrupt"),
+        ([*peg, "--validation", "--execute", "99"], "--execute: expected an integer in [1, 4]"),
+        ([*peg, "--task", "lift"], "trained on ['peg'], not on 'lift'"),
+        ([*peg, "--trials", "4"], f"seeds [{evaluate.EVAL_SEED_BASE + 3}] were used for"),
+    ]
+    for argv, names in table:
+        assert names in _refused(evaluate.main, argv, capsys), argv
+    assert sorted(os.listdir()) == ["cut.pt", "runs"] and os.listdir("runs") == ["peg"]
+    assert os.listdir("runs/peg") == ["ckpt.pt"]
 
 
-def test_eval_refuses_a_checkpoint_of_another_task(workdir):
+def test_plots_refuses_bad_flags(workdir, capsys):
+    import plots
+
+    for argv, names in (([], "figure"), (["bars"], "figure"), (["mask", "--preset", "huge"],
+                        "unknown preset 'huge'"), (["mask", "--variant", "x"], "--variant")):
+        assert names in _refused(plots.main, argv, capsys), argv
+    assert not os.listdir()
+
+
+def test_a_run_stopped_before_its_first_checkpoint_is_not_taken_for_one(workdir, monkeypatch):
+    import eval as evaluate
+    import train
+
+    def stopped(*args):
+        if args[-1] >= 0.5:  # the third of four steps
+            raise KeyboardInterrupt
+        return draw_step(*args)
+
+    draw_step = train.draw_step
+    monkeypatch.setattr(train, "draw_step", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        train.main(TRAIN_SMALL + ["--steps", "4", "--name", "cut"])
+    assert os.listdir("runs/cut") == ["log.jsonl"]  # two rows, no checkpoint
+    assert evaluate.newest_checkpoint("peg") is None
+    monkeypatch.setattr(train, "draw_step", draw_step)
+    assert train.setup(TRAIN_SMALL + ["--name", "cut", "--resume"])[2] is None
+    train.main(TRAIN_SMALL + ["--steps", "1", "--name", "cut", "--resume"])  # from step 0
+    assert [json.loads(line)["step"] for line in open("runs/cut/log.jsonl")] == [1]
+    assert evaluate.newest_checkpoint("peg") == os.path.join("runs", "cut", "ckpt.pt")
+
+
+def test_eval_refuses_a_checkpoint_of_another_task(workdir, capsys):
     import eval as evaluate
     import train
 
     train.save_atomic({"model": {}, "config": {}, "tasks": ["peg", "sort"]}, "runs/x/ckpt.pt")
-    with pytest.raises(ValueError, match=r"trained on \['peg', 'sort'\], not on 'lift'"):
-        evaluate.main(["--task", "lift", "--ckpt", "runs/x/ckpt.pt"])
+    err = _refused(evaluate.main, ["--task", "lift", "--ckpt", "runs/x/ckpt.pt"], capsys)
+    assert "trained on ['peg', 'sort'], not on 'lift'" in err
     assert os.listdir("runs/x") == ["ckpt.pt"]
 
 
@@ -2004,7 +2098,6 @@ def _png(path):
 
 def test_loss_curves_have_a_log_axis_and_a_line_per_term(tmp_path):
     import plots
-    import train
 
     history = [{"step": s, "loss": 1 / s, "video": 0.5 / s, "tactile": 0.0, "action": 0.2 / s,
                 "proxy": 1e-8, "lr": 1e-3} for s in range(10, 110, 10)]
@@ -2015,8 +2108,7 @@ def test_loss_curves_have_a_log_axis_and_a_line_per_term(tmp_path):
     assert set(lines) == {"loss", "video", "action", "proxy"}  # an all-zero term has no line
     np.testing.assert_array_equal(lines["video"].get_xdata(), range(10, 110, 10))
     np.testing.assert_allclose(lines["video"].get_ydata(), [r["video"] for r in history])
-    train.plot_losses(history, str(tmp_path / "loss.png"))
-    assert _png(tmp_path / "loss.png").shape == (480, 800, 3)
+    assert _png(tmp_path / "a.png").shape == (480, 800, 3)
 
 
 def test_contact_timeline_draws_what_was_recorded(tmp_path):

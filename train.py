@@ -25,12 +25,14 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from tqdm import tqdm
 
+import cli
 import proxy
 from tactile_wam import (VARIANTS, WAN_BACKBONE, Config, TactileWAM, normalize, to_unit,
                          vae_input)
 
 SEED = 42
 DATA_DIR = "data"
+RUN_DIR = "runs"  # train.py writes runs/<name>/ckpt.pt; eval.py finds checkpoints here
 # What a preset trains by default; every value can be overridden on the command line.
 TRAIN_DEFAULTS = {
     "tiny": dict(episodes=200, steps=6000, batch_size=8, lr=1e-3, vae_steps=3000, vae_phi=1.0,
@@ -127,9 +129,6 @@ def example_batch(cfg: Config, batch_size: int = 2, seed: int = 0) -> dict:
     }
 
 
-RUN_DIR = "runs"  # train.py writes runs/<name>/ckpt.pt; eval.py finds checkpoints here
-
-
 NOISE_STREAMS = ("index", "level", "video", "tactile", "action")
 
 
@@ -151,13 +150,6 @@ def noise_streams(seed: int) -> dict:
 # ----------------------------------------------------------------------------- checkpoints
 
 
-# Config options that were tried and left the code after commit e5ff1a1, at the paper's values;
-# a checkpoint made before then loads when it holds these values.
-RETIRED_OPTIONS = {"state_in_actions": False, "action_change_weight": 0.0,
-                   "actions_read_future_touch": True, "videoclean_rule": "literal",
-                   "bias_keys": "future", "proxy_anchor": "observed"}
-
-
 def load_checkpoint(path: str, cfg: Config | None = None) -> dict:
     """Load a checkpoint, with a clear error for a truncated file or a mismatched config."""
     try:
@@ -169,11 +161,6 @@ def load_checkpoint(path: str, cfg: Config | None = None) -> dict:
                          f"{err}); delete it or train again") from err
     if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
         raise ValueError(f"checkpoint {path} has no model/config entries: not a Tactile-WAM run")
-    for key, paper in RETIRED_OPTIONS.items():
-        value = ckpt["config"].pop(key, paper)
-        if value != paper:
-            raise ValueError(f"checkpoint {path} was trained with {key}={value!r}, an option "
-                             f"tried and not adopted; load it at commit e5ff1a1")
     if cfg is not None:
         want = asdict(cfg)
         diff = {k: (v, want.get(k)) for k, v in ckpt["config"].items()
@@ -189,17 +176,10 @@ def load_checkpoint(path: str, cfg: Config | None = None) -> dict:
 DEFAULT_WEIGHTS = "raw"
 
 
-def with_unit_proxy_scale(model: TactileWAM, state: dict) -> dict:
-    """A checkpoint from before 'proxy_scale' (commit 32b483c and older) trained on raw Phi."""
-    if hasattr(model, "proxy_scale") and "proxy_scale" not in state:
-        return {**state, "proxy_scale": torch.ones(6)}
-    return state
-
-
 def model_from_checkpoint(ckpt: dict, weights: str = DEFAULT_WEIGHTS) -> TactileWAM:
     """Rebuild the model of a checkpoint; weights 'ema' or 'raw'."""
     model = TactileWAM(Config(**ckpt["config"]))  # Config turns the saved sizes into tuples
-    model.load_state_dict(with_unit_proxy_scale(model, ckpt["model"]))
+    model.load_state_dict(ckpt["model"])
     if weights == "ema":
         model.load_state_dict(ckpt["ema"], strict=False)
     model.vae.freeze()
@@ -221,7 +201,12 @@ def read_state_dict(path: str) -> dict:
             raise ValueError(f"reading {path} needs the safetensors package "
                              f"(pip install safetensors), or convert it to a .pt file") from err
         return load_file(path)
-    sd = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        sd = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise  # more than tensors (read_init reads it as a run's checkpoint)
+    except Exception as err:
+        raise ValueError(f"{path} is truncated or corrupt ({type(err).__name__}: {err})") from err
     if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
         raise ValueError(f"{path} is not a state dict of tensors")
     return sd
@@ -561,7 +546,7 @@ def full_training_state(model, opt, ema: dict, fsdp: bool) -> tuple:
 def load_training_state(model, opt, ema: dict, ckpt: dict, fsdp: bool):
     """The inverse of full_training_state: every rank loads the full state and keeps its shard."""
     if not fsdp:
-        model.load_state_dict(with_unit_proxy_scale(model, ckpt["model"]))
+        model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         for k in ema:
             ema[k].copy_(ckpt["ema"][k])
@@ -569,89 +554,85 @@ def load_training_state(model, opt, ema: dict, ckpt: dict, fsdp: bool):
     from torch.distributed.checkpoint.state_dict import StateDictOptions, set_state_dict
     from torch.distributed.tensor import distribute_tensor
 
-    set_state_dict(model, opt, model_state_dict=with_unit_proxy_scale(model, ckpt["model"]),
+    set_state_dict(model, opt, model_state_dict=ckpt["model"],
                    optim_state_dict=ckpt["optimizer"],
                    options=StateDictOptions(full_state_dict=True))
     for k, v in ema.items():
         v.copy_(distribute_tensor(ckpt["ema"][k], v.device_mesh, v.placements))
 
 
-def init_weights(path: str, model: TactileWAM) -> dict:
-    """The state dict --init-from names. A run's checkpoint gives its raw weights, and only if
-    it shares this run's frozen VAE: its backbone learned that VAE's latents. A Wan2.2 state
-    dict loads with a warning: its backbone learned the latents of Wan2.2's VAE, not the
-    stand-in's that it is shown here."""
+def read_init(path: str, vae_path: str) -> tuple:
+    """--init-from's state dict, and whether it is a Wan2.2 file rather than a run's checkpoint.
+    A run's raw weights start this run only if it shares this run's frozen VAE (the one at
+    `vae_path`): its backbone learned that VAE's latents."""
     try:
-        state_dict = read_state_dict(path)
+        return read_state_dict(path), True
     except pickle.UnpicklingError:  # more than tensors: a run's checkpoint, or no state dict
-        ckpt = load_checkpoint(path)
-    else:
-        log0(f"warning: --init-from {path}: this run's latents come from the stand-in VAE, not "
-             f"from Wan2.2's, so the Wan backbone reads latents of another VAE than the one it "
-             f"was trained on; only a real Wan2.2 VAE would make its weights meaningful")
-        return state_dict
-    own = model.vae.state_dict()
-    theirs = {k.removeprefix("vae."): v for k, v in ckpt["model"].items() if k.startswith("vae.")}
+        state_dict = load_checkpoint(path)["model"]
+    own = torch.load(vae_path, weights_only=True) if os.path.exists(vae_path) else {}
+    theirs = {k.removeprefix("vae."): v for k, v in state_dict.items() if k.startswith("vae.")}
     if theirs.keys() != own.keys() or not all(torch.equal(v, own[k]) for k, v in theirs.items()):
-        raise ValueError(f"--init-from {path}: its VAE is not this run's (train it with the same "
-                         f"--tasks, --episodes, --seed and VAE settings)")
-    return ckpt["model"]
+        made = "" if own else ", not pretrained yet"
+        raise ValueError(f"--init-from {path}: its VAE is not this run's ({vae_path}{made}); "
+                         f"train with its --tasks, --episodes, --seed and VAE settings")
+    return state_dict, False
+
+# ----------------------------------------------------------------------------- command line
 
 
-def plot_losses(history: list, path: str):
-    """loss.png: every loss term against the step on a log scale (plots.loss_curves)."""
-    import plots
+def config_field(pair: str) -> str:
+    """--set's argparse type: FIELD=VALUE of a Config field and its type, kept as typed."""
+    try:
+        config_overrides([pair])
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return pair
 
-    plots.loss_curves(history, path)
 
-# ----------------------------------------------------------------------------- main
+def parser() -> argparse.ArgumentParser:
+    """train.py's flags, each value checked as it is parsed (cli.py)."""
+    from tasks import TASKS
 
-
-def parse_args(argv=None):
+    tasks = cli.comma_list(cli.one_of(TASKS, "task"), "task")
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     size = p.add_mutually_exclusive_group()
     size.add_argument("--tiny", action="store_const", const="tiny", dest="preset")
     size.add_argument("--full", action="store_const", const="full", dest="preset")
-    p.add_argument("--tasks", default="peg", help="comma-separated, e.g. peg,lift")
-    p.add_argument("--variant", default="full")
-    p.add_argument("--steps", type=int)
-    p.add_argument("--episodes", type=int, help="demos per task")
-    p.add_argument("--batch-size", type=int, help="global batch")
-    p.add_argument("--lr", type=float)
-    p.add_argument("--vae-steps", type=int, help="VAE stand-in pretraining steps")
-    p.add_argument("--vae-phi", type=float, help="weight of Phi's SmoothL1 in the VAE's loss")
-    p.add_argument("--vae", metavar="PATH", help="a VAE stand-in state dict to freeze, instead "
-                   "of pretraining one")
-    p.add_argument("--init-from", metavar="PATH", help="a Wan2.2-TI2V-5B WanModel state dict "
-                   "(.pt, .safetensors or a folder of shards), or a run's ckpt.pt, whose "
-                   "backbone starts this run (a visually pretrained start, as in the paper)")
-    p.add_argument("--seed", type=int, default=SEED)
+    p.add_argument("--tasks", default="peg", type=lambda text: ",".join(tasks(text)),
+                   help="comma-separated, e.g. peg,lift")
+    p.add_argument("--variant", default="full", type=cli.one_of(VARIANTS, "variant"))
+    p.add_argument("--steps", type=cli.positive_int)
+    p.add_argument("--episodes", type=cli.positive_int, help="demos per task")
+    p.add_argument("--batch-size", type=cli.positive_int, help="global batch")
+    p.add_argument("--lr", type=cli.positive_float)
+    p.add_argument("--vae-steps", type=cli.nonnegative_int,
+                   help="VAE stand-in pretraining steps")
+    p.add_argument("--vae-phi", type=cli.number(float, 0),
+                   help="weight of Phi's SmoothL1 in the VAE's loss")
+    p.add_argument("--vae", metavar="PATH", type=cli.existing_path, help="a VAE stand-in state "
+                   "dict to freeze, instead of pretraining one")
+    p.add_argument("--init-from", metavar="PATH", type=cli.existing_path, help="a Wan2.2-TI2V-5B "
+                   "WanModel state dict (.pt, .safetensors or a folder of shards), or a run's "
+                   "ckpt.pt, whose backbone starts this run (a visually pretrained start, as in "
+                   "the paper)")
+    p.add_argument("--seed", type=cli.nonnegative_int, default=SEED)
     p.add_argument("--name", help="run name (default: <tasks>-<variant>-<preset>)")
     p.add_argument("--resume", action="store_true", help="continue runs/<name>/ckpt.pt")
-    p.add_argument("--stop-after", type=int, help="stop (as if killed) after this many steps")
-    p.add_argument("--ckpt-every", type=int, default=500)
-    p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--stop-after", type=cli.positive_int,
+                   help="stop (as if killed) after this many steps")
+    p.add_argument("--ckpt-every", type=cli.positive_int, default=500)
+    p.add_argument("--log-every", type=cli.positive_int, default=10)
     p.add_argument("--dtype", default="auto", choices=["auto", "float32", "bfloat16"],
                    help="autocast dtype; auto: bf16 on CUDA, on a CPU only where a timed step "
                         "runs faster in it (an AVX2 CPU emulates bf16 matmuls 100x slower)")
-    p.add_argument("--threads", type=int, help="CPU threads per process (default: torch's, "
-                   "all cores); 1 for runs side by side (bench.py model compares 1 and 2)")
+    p.add_argument("--threads", type=cli.positive_int, help="CPU threads per process (default: "
+                   "torch's, all cores); 1 for runs side by side (bench.py model compares 1, 2)")
     p.add_argument("--fsdp", action="store_true", help="FSDP2 fully_shard instead of DDP")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override a Config field, e.g. --set latent_channels=16")
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    args = p.parse_args(argv)
-    args.preset = args.preset or "tiny"
-    for key, value in TRAIN_DEFAULTS[args.preset].items():
-        if getattr(args, key, None) is None:
-            setattr(args, key, value)
-    args.name = args.name or f"{args.tasks.replace(',', '+')}-{args.variant}-{args.preset}"
-    if args.vae is not None and not os.path.exists(args.vae):
-        p.error(f"--vae {args.vae}: no such file")
-    if args.vae is None and args.vae_steps <= 0:
-        p.error(f"the {args.preset} preset would freeze a random VAE: pass --vae PATH (a "
-                f"pretrained stand-in) or --vae-steps N with N > 0 to pretrain one")
-    return args
+                   type=config_field, help="override a Config field, e.g. --set latent_channels=16")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu",
+                   choices=["cpu", "cuda"])
+    return p
 
 
 # Config fields that have a command-line flag or a fixed source of their own.
@@ -669,15 +650,15 @@ def config_overrides(pairs: list) -> dict:
     for pair in pairs:
         key, sep, text = pair.partition("=")
         if not sep or key not in defaults:
-            raise ValueError(f"--set takes FIELD=VALUE with FIELD one of {sorted(defaults)}, "
+            raise ValueError(f"expected FIELD=VALUE with FIELD one of {sorted(defaults)}, "
                              f"got {pair!r}")
         if key in SET_ELSEWHERE:
-            raise ValueError(f"--set {key}: {key} is set by {SET_ELSEWHERE[key]}")
+            raise ValueError(f"{pair}: {key} is set by {SET_ELSEWHERE[key]}")
         try:
             value = ast.literal_eval(text)
         except (ValueError, SyntaxError):
             value = text
-        out[key] = _typed_like(value, defaults[key], f"--set {pair}")
+        out[key] = _typed_like(value, defaults[key], pair)
     return out
 
 
@@ -696,18 +677,42 @@ def _typed_like(value, default, where: str):
                      f"got {value!r}")
 
 
-def check_args(args):
-    """Unknown tasks or variant fail before anything is collected or written."""
-    from tasks import TASKS
+def setup(argv=None) -> tuple:
+    """Everything a run starts from, checked before any demo, VAE or model work: (args, cfg,
+    the checkpoint to resume or None, read_init's answer for --init-from or None). A bad value,
+    a Config that refuses the --set values or a checkpoint that cannot be used is answered as
+    argparse answers a bad flag: usage, one line, exit status 2."""
+    p = parser()
+    args = p.parse_args(argv)
+    args.preset = args.preset or "tiny"
+    for key, value in TRAIN_DEFAULTS[args.preset].items():
+        if getattr(args, key, None) is None:
+            setattr(args, key, value)
+    args.name = args.name or f"{args.tasks.replace(',', '+')}-{args.variant}-{args.preset}"
+    if args.vae is None and args.vae_steps == 0:
+        p.error(f"the {args.preset} preset would freeze a random VAE: pass --vae PATH (a "
+                f"pretrained stand-in) or --vae-steps N with N > 0 to pretrain one")
+    world = int(os.environ.get("WORLD_SIZE", 1))
+    if args.batch_size % world:
+        p.error(f"argument --batch-size: {args.batch_size} does not divide by the {world} "
+                f"processes")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        p.error("argument --device: 'cuda', but torch finds no CUDA device")
+    try:
+        cfg = Config.preset(args.preset, variant=args.variant, grad_checkpoint=args.device ==
+                            "cuda", **config_overrides(args.set))
+    except ValueError as err:  # the preset and the variant are valid: the --set values are not
+        cli.refuse(p, ValueError(f"argument --set: {' '.join(args.set)}: {err}"))
+    ckpt_path = os.path.join(RUN_DIR, args.name, "ckpt.pt")
+    try:
+        resumed = (load_checkpoint(ckpt_path, cfg) if args.resume and os.path.exists(ckpt_path)
+                   else None)
+        init = read_init(args.init_from, vae_path(args, cfg)) if args.init_from else None
+    except ValueError as err:  # truncated, of another config, or of another VAE
+        cli.refuse(p, err)
+    return args, cfg, resumed, init
 
-    unknown = [t for t in args.tasks.split(",") if t not in TASKS]
-    if unknown:
-        raise ValueError(f"--tasks {args.tasks!r}: unknown task(s) {unknown}; valid tasks: "
-                         f"{', '.join(sorted(TASKS))} (comma-separated)")
-    if args.variant not in VARIANTS:
-        raise ValueError(f"--variant {args.variant!r} is unknown; valid variants: "
-                         f"{', '.join(sorted(VARIANTS))}")
-    config_overrides(args.set)
+# ----------------------------------------------------------------------------- the pipeline
 
 
 def setup_distributed(device: str):
@@ -722,71 +727,76 @@ def setup_distributed(device: str):
     return rank, world, torch.device("cpu")
 
 
-def main(argv=None):
-    args = parse_args(argv)
-    check_args(args)
-    rank, world, device = setup_distributed(args.device)
-    if args.batch_size % world:
-        raise ValueError(f"--batch-size {args.batch_size} must divide by the {world} processes")
-    torch.manual_seed(args.seed)
-    on_cuda = device.type == "cuda"
-    if not on_cuda and args.threads:
-        torch.set_num_threads(args.threads)
-    if on_cuda:
-        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
-    cfg = Config.preset(args.preset, variant=args.variant, grad_checkpoint=on_cuda,
-                        **config_overrides(args.set))
-    run_dir = os.path.join(RUN_DIR, args.name)
-    os.makedirs(run_dir, exist_ok=True)
-    ckpt_path = os.path.join(run_dir, "ckpt.pt")
-
-    # 1. Demonstrations (rank 0 collects, the others wait for the cache).
-    tasks = args.tasks.split(",")
-    size = cfg.image_size
-    if rank == 0:
-        episodes = [ep for t in tasks for ep in demos(t, args.episodes, args.seed, size)]
-    if world > 1:
+def rank0_first(make):
+    """make() on rank 0, then on the other ranks, which read what rank 0 cached."""
+    rank = dist.get_rank() if dist.is_initialized() else 0
+    out = make() if rank == 0 else None
+    if dist.is_initialized():
         dist.barrier()
-    if rank > 0:
-        episodes = [ep for t in tasks for ep in demos(t, args.episodes, args.seed, size)]
+    return out if rank == 0 else make()
+
+
+def all_demos(args, cfg: Config) -> list:
+    """1. Every task's demonstrations, collected once and cached."""
+    tasks = args.tasks.split(",")
+    episodes = rank0_first(lambda: [ep for t in tasks
+                                    for ep in demos(t, args.episodes, args.seed, cfg.image_size)])
     log0(f"{len(episodes)} demos of {tasks}, {sum(len(e['action']) for e in episodes)} steps, "
          f"expert success {np.mean([bool(e['success']) for e in episodes]):.0%}")
+    return episodes
 
-    # 2. The VAE stand-in, pretrained once per data set and preset, then frozen.
-    model = TactileWAM(cfg).to(device)
+
+def vae_path(args, cfg: Config) -> str:
+    """--vae, or the cache of the VAE stand-in pretrained on this data set by this recipe."""
     import envs
 
-    vae_path = args.vae
-    if vae_path is None:
-        vae_key = [tasks, envs.VERSION, args.episodes, args.seed, args.vae_steps,
-                   cfg.latent_channels, cfg.spatial_factor, cfg.vae_width, list(size)]
-        vae_key += [args.vae_phi] if args.vae_phi else []  # older caches keep their names
-        tag = hashlib.sha1(json.dumps(vae_key).encode()).hexdigest()[:10]
-        vae_path = os.path.join(DATA_DIR, f"vae-{args.preset}-{tag}.pt")
-    if rank == 0:
-        pretrain_vae(model, episodes, args.vae_steps, vae_path, args.seed, args.vae_phi)
-    if world > 1:
-        dist.barrier()
-    if rank > 0:  # the other ranks load what rank 0 cached
-        pretrain_vae(model, episodes, args.vae_steps, vae_path, args.seed, args.vae_phi)
-    if args.init_from:
-        missing, unexpected = load_wan_backbone(model, init_weights(args.init_from, model))
+    if args.vae:
+        return args.vae
+    key = [args.tasks.split(","), envs.VERSION, args.episodes, args.seed, args.vae_steps,
+           cfg.latent_channels, cfg.spatial_factor, cfg.vae_width, list(cfg.image_size),
+           args.vae_phi]
+    tag = hashlib.sha1(json.dumps(key).encode()).hexdigest()[:10]
+    return os.path.join(DATA_DIR, f"vae-{args.preset}-{tag}.pt")
+
+
+def model_with_frozen_vae(args, cfg: Config, device, episodes: list, init) -> TactileWAM:
+    """2. The model, its VAE stand-in pretrained once (or --vae) and frozen, and its backbone
+    from --init-from (read_init's answer)."""
+    model = TactileWAM(cfg).to(device)
+    path = vae_path(args, cfg)
+    rank0_first(lambda: pretrain_vae(model, episodes, args.vae_steps, path, args.seed,
+                                     args.vae_phi))
+    if init:
+        state_dict, from_wan = init
+        if from_wan:
+            log0(f"warning: --init-from {args.init_from}: this run's latents come from the "
+                 f"stand-in VAE, not from Wan2.2's, so the Wan backbone reads latents of another "
+                 f"VAE than the one it was trained on; only a real Wan2.2 VAE would make its "
+                 f"weights meaningful")
+        missing, unexpected = load_wan_backbone(model, state_dict)
         log0(f"loaded the backbone from {args.init_from}: {len(missing)} missing keys "
              f"{missing[:5]}, {len(unexpected)} unexpected keys {unexpected[:5]}")
+    return model
 
-    # 3. Normalisation (App. B) and the training windows with their latents.
-    stats = fit_normalization(episodes)
+
+def training_windows(model: TactileWAM, episodes: list) -> tuple:
+    """3. Normalisation (App. B), then the training windows with their latents: (stats, data)."""
+    cfg, stats = model.cfg, fit_normalization(episodes)
     for key, value in stats.items():  # the data's percentiles, kept in the checkpoint
         getattr(model, key).copy_(torch.as_tensor(value, dtype=torch.float32))
     data = Windows(episodes, cfg, stats, cfg.text_len)
     data.encode_all(model)
-    if cfg.parts.proxy_loss and cfg.proxy_normalized:  # the paper is silent on Phi's scale
+    if cfg.parts.proxy_loss:  # the paper is silent on Phi's scale
         valid = data.frame_valid()[:, 1:]  # transitions into frames past the end are Phi = 0
         f_star = data.precomputed["tactile_proxy"].flatten(1, 2)[valid]
         model.proxy_scale.copy_(proxy_spread(f_star))
         log0(f"proxy scale (std of F* per dim): {model.proxy_scale.tolist()}")
+    return stats, data
 
-    # 4. The distributed wrapper, then optimiser, schedule and EMA over the (sharded) weights.
+
+def distributed_optimizer(model: TactileWAM, args, world: int, device) -> tuple:
+    """4. The distributed wrapper, then optimiser, schedule and EMA over the (sharded) weights:
+    (the model to call, opt, sched, ema, whether FSDP shards it)."""
     train_model, fsdp = model, world > 1 and args.fsdp
     if fsdp:
         from torch.distributed.fsdp import fully_shard
@@ -798,22 +808,63 @@ def main(argv=None):
         fully_shard(model, reshard_after_forward=False, ignored_params=set(model.vae.parameters()))
     elif world > 1:
         train_model = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[device.index] if on_cuda else None)
+            model, device_ids=[device.index] if device.type == "cuda" else None)
     torch.manual_seed(args.seed)
     opt = make_optimizer(model, args.lr, fused=not fsdp)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(args.steps))
     ema = {n: p.detach().float().clone() for n, p in model.named_parameters() if p.requires_grad}
+    return train_model, opt, sched, ema, fsdp
+
+
+def autocast_dtype(args, resumed, model: TactileWAM, data: Windows, world: int,
+                   device) -> torch.dtype:
+    """--dtype: a resumed run keeps its dtype; every rank takes rank 0's timed choice."""
+    kept = resumed and resumed["args"].get("dtype_used")
+    dtype = (getattr(torch, kept.removeprefix("torch.")) if kept else
+             compute_dtype(args.dtype, model, data, args.batch_size // world, device))
+    if world > 1 and device.type == "cpu":
+        flag = torch.tensor([dtype == torch.bfloat16])
+        dist.broadcast(flag, 0)
+        dtype = torch.bfloat16 if flag.item() else torch.float32
+    log0(f"autocast dtype: {dtype} (--dtype {args.dtype})")
+    return dtype
+
+
+def trim_log(path: str, step: int):
+    """A killed run logged past its checkpoint: keep log.jsonl's rows up to `step`."""
+    with open(path) as f:
+        kept = [line for line in f if line.strip() and json.loads(line)["step"] <= step]
+    with open(path, "w") as f:
+        f.writelines(kept)
+
+
+def main(argv=None):
+    args, cfg, resumed, init = setup(argv)  # every check, before any work
+    rank, world, device = setup_distributed(args.device)
+    torch.manual_seed(args.seed)
+    if device.type == "cpu" and args.threads:
+        torch.set_num_threads(args.threads)
+    if device.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
+    episodes = all_demos(args, cfg)
+    model = model_with_frozen_vae(args, cfg, device, episodes, init)
+    stats, data = training_windows(model, episodes)
+    train_model, opt, sched, ema, fsdp = distributed_optimizer(model, args, world, device)
     trainable = [p for p in model.parameters() if p.requires_grad]
     streams = noise_streams(args.seed)  # batches and noise, saved for --resume
     step, history = 0, []
-    if args.resume and os.path.exists(ckpt_path):
-        ckpt = load_checkpoint(ckpt_path, cfg)
-        load_training_state(model, opt, ema, ckpt, fsdp)
-        sched.load_state_dict(ckpt["scheduler"])
-        for name, state in ckpt["generators"].items():
+    # runs/<name>/ appears with the first log row: a run without ckpt.pt is not one to load.
+    run_dir = os.path.join(RUN_DIR, args.name)
+    ckpt_path, log_path = os.path.join(run_dir, "ckpt.pt"), os.path.join(run_dir, "log.jsonl")
+    if resumed:
+        load_training_state(model, opt, ema, resumed, fsdp)
+        sched.load_state_dict(resumed["scheduler"])
+        for name, state in resumed["generators"].items():
             streams[name].set_state(state)
-        step, history = ckpt["step"], ckpt["history"]
+        step, history = resumed["step"], resumed["history"]
         log0(f"resumed {ckpt_path} at step {step}")
+    if rank == 0 and os.path.exists(log_path):
+        trim_log(log_path, step)
 
     def save(final=False):
         model_sd, opt_sd, ema_sd = full_training_state(model, opt, ema, fsdp)  # collective
@@ -823,35 +874,23 @@ def main(argv=None):
                 "scheduler": sched.state_dict(), "step": step, "config": asdict(cfg),
                 "normalization": stats, "history": history,
                 "generators": {k: g.get_state() for k, g in streams.items()},
-                "tasks": tasks, "train_seeds": [int(e["seed"]) for e in episodes],
+                "tasks": args.tasks.split(","), "train_seeds": [int(e["seed"]) for e in episodes],
                 "args": vars(args), "final": final}
         save_atomic(ckpt, ckpt_path)
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             json.dump({"config": asdict(cfg), "args": vars(args)}, f, indent=2)
         if history:
-            plot_losses(history, os.path.join(run_dir, "loss.png"))
+            import plots
+
+            plots.loss_curves(history, os.path.join(run_dir, "loss.png"))
 
     # 5. The training loop: one flat loop, a fixed log line.
-    resumed = step and ckpt["args"].get("dtype_used")  # a resumed run keeps its dtype
-    dtype = (getattr(torch, resumed.removeprefix("torch.")) if resumed else
-             compute_dtype(args.dtype, model, data, args.batch_size // world, device))
-    if world > 1 and device.type == "cpu":  # every rank takes rank 0's timing
-        flag = torch.tensor([dtype == torch.bfloat16])
-        dist.broadcast(flag, 0)
-        dtype = torch.bfloat16 if flag.item() else torch.float32
+    dtype = autocast_dtype(args, resumed, model, data, world, device)
     args.dtype_used = str(dtype)  # saved with the checkpoint's args
-    log0(f"autocast dtype: {dtype} (--dtype {args.dtype})")
     autocast = torch.autocast(device.type, dtype=dtype, enabled=dtype != torch.float32)
     model.train()
     local = args.batch_size // world
     bar = tqdm(total=args.steps, initial=step, desc=f"train {args.name}", disable=rank > 0)
-    log_path = os.path.join(run_dir, "log.jsonl")
-    if rank == 0 and os.path.exists(log_path):  # a killed run logged past its checkpoint
-        with open(log_path) as f:
-            kept = [line for line in f if line.strip() and json.loads(line)["step"] <= step]
-        with open(log_path, "w") as f:
-            f.writelines(kept)
-    log_file = open(log_path, "a")
     t_last, logged = time.time(), step
     stop_at = min(args.steps, step + args.stop_after) if args.stop_after else args.steps
     while step < stop_at:
@@ -875,8 +914,10 @@ def main(argv=None):
                    "grad_norm": round(float(grad_norm), 4), "lr": sched.get_last_lr()[0],
                    "ms_per_step": round(1000 * dt, 1)}
             history.append(row)
-            log_file.write(json.dumps(row) + "\n")
-            log_file.flush()
+            if rank == 0:
+                os.makedirs(run_dir, exist_ok=True)
+                with open(log_path, "a") as f:
+                    f.write(json.dumps(row) + "\n")
             bar.set_postfix_str(f"loss {logs['loss']:.4f} | video {logs['video']:.4f} | touch "
                                 f"{logs.get('tactile', 0):.4f} | action {logs['action']:.4f} | "
                                 f"{1000 * dt:.0f} ms/it")
