@@ -152,7 +152,8 @@ def setup(argv=None) -> tuple:
 
 
 def newest_checkpoint(task: str) -> str | None:
-    """The most recently written runs/*/ckpt.pt that was trained on `task`."""
+    """The most recently written runs/*/ckpt.pt that was trained on `task` (a run stopped
+    before its first checkpoint has none, and is not one)."""
     found = []
     for path in glob.glob(os.path.join(RUN_DIR, "*", "ckpt.pt")):
         cfg_path = os.path.join(os.path.dirname(path), "config.json")

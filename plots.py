@@ -19,6 +19,8 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 from matplotlib.ticker import MaxNLocator
 
+import cli
+
 LOSS_TERMS = ("loss", "video", "tactile", "action", "proxy")  # keys of train.py's log rows
 PAD_COLOURS = {"left": "tab:red", "right": "tab:blue"}
 
@@ -226,7 +228,6 @@ def attention_mask(cells: dict, path: str, title: str = "", size_px=(760, 760),
 def main(argv=None) -> str:
     import torch
 
-    import cli
     from tactile_wam import PRESETS, VARIANTS, Config, TactileWAM
 
     p = argparse.ArgumentParser(description="Figures drawn from the code alone, no run needed.")

@@ -554,8 +554,7 @@ def load_training_state(model, opt, ema: dict, ckpt: dict, fsdp: bool):
     from torch.distributed.checkpoint.state_dict import StateDictOptions, set_state_dict
     from torch.distributed.tensor import distribute_tensor
 
-    set_state_dict(model, opt, model_state_dict=ckpt["model"],
-                   optim_state_dict=ckpt["optimizer"],
+    set_state_dict(model, opt, model_state_dict=ckpt["model"], optim_state_dict=ckpt["optimizer"],
                    options=StateDictOptions(full_state_dict=True))
     for k, v in ema.items():
         v.copy_(distribute_tensor(ckpt["ema"][k], v.device_mesh, v.placements))
@@ -569,7 +568,7 @@ def read_init(path: str, vae_path: str) -> tuple:
         return read_state_dict(path), True
     except pickle.UnpicklingError:  # more than tensors: a run's checkpoint, or no state dict
         state_dict = load_checkpoint(path)["model"]
-    own = torch.load(vae_path, weights_only=True) if os.path.exists(vae_path) else {}
+    own = read_state_dict(vae_path) if os.path.exists(vae_path) else {}
     theirs = {k.removeprefix("vae."): v for k, v in state_dict.items() if k.startswith("vae.")}
     if theirs.keys() != own.keys() or not all(torch.equal(v, own[k]) for k, v in theirs.items()):
         made = "" if own else ", not pretrained yet"
@@ -578,61 +577,6 @@ def read_init(path: str, vae_path: str) -> tuple:
     return state_dict, False
 
 # ----------------------------------------------------------------------------- command line
-
-
-def config_field(pair: str) -> str:
-    """--set's argparse type: FIELD=VALUE of a Config field and its type, kept as typed."""
-    try:
-        config_overrides([pair])
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
-    return pair
-
-
-def parser() -> argparse.ArgumentParser:
-    """train.py's flags, each value checked as it is parsed (cli.py)."""
-    from tasks import TASKS
-
-    tasks = cli.comma_list(cli.one_of(TASKS, "task"), "task")
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    size = p.add_mutually_exclusive_group()
-    size.add_argument("--tiny", action="store_const", const="tiny", dest="preset")
-    size.add_argument("--full", action="store_const", const="full", dest="preset")
-    p.add_argument("--tasks", default="peg", type=lambda text: ",".join(tasks(text)),
-                   help="comma-separated, e.g. peg,lift")
-    p.add_argument("--variant", default="full", type=cli.one_of(VARIANTS, "variant"))
-    p.add_argument("--steps", type=cli.positive_int)
-    p.add_argument("--episodes", type=cli.positive_int, help="demos per task")
-    p.add_argument("--batch-size", type=cli.positive_int, help="global batch")
-    p.add_argument("--lr", type=cli.positive_float)
-    p.add_argument("--vae-steps", type=cli.nonnegative_int,
-                   help="VAE stand-in pretraining steps")
-    p.add_argument("--vae-phi", type=cli.number(float, 0),
-                   help="weight of Phi's SmoothL1 in the VAE's loss")
-    p.add_argument("--vae", metavar="PATH", type=cli.existing_path, help="a VAE stand-in state "
-                   "dict to freeze, instead of pretraining one")
-    p.add_argument("--init-from", metavar="PATH", type=cli.existing_path, help="a Wan2.2-TI2V-5B "
-                   "WanModel state dict (.pt, .safetensors or a folder of shards), or a run's "
-                   "ckpt.pt, whose backbone starts this run (a visually pretrained start, as in "
-                   "the paper)")
-    p.add_argument("--seed", type=cli.nonnegative_int, default=SEED)
-    p.add_argument("--name", help="run name (default: <tasks>-<variant>-<preset>)")
-    p.add_argument("--resume", action="store_true", help="continue runs/<name>/ckpt.pt")
-    p.add_argument("--stop-after", type=cli.positive_int,
-                   help="stop (as if killed) after this many steps")
-    p.add_argument("--ckpt-every", type=cli.positive_int, default=500)
-    p.add_argument("--log-every", type=cli.positive_int, default=10)
-    p.add_argument("--dtype", default="auto", choices=["auto", "float32", "bfloat16"],
-                   help="autocast dtype; auto: bf16 on CUDA, on a CPU only where a timed step "
-                        "runs faster in it (an AVX2 CPU emulates bf16 matmuls 100x slower)")
-    p.add_argument("--threads", type=cli.positive_int, help="CPU threads per process (default: "
-                   "torch's, all cores); 1 for runs side by side (bench.py model compares 1, 2)")
-    p.add_argument("--fsdp", action="store_true", help="FSDP2 fully_shard instead of DDP")
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   type=config_field, help="override a Config field, e.g. --set latent_channels=16")
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu",
-                   choices=["cpu", "cuda"])
-    return p
 
 
 # Config fields that have a command-line flag or a fixed source of their own.
@@ -677,6 +621,63 @@ def _typed_like(value, default, where: str):
                      f"got {value!r}")
 
 
+def config_field(pair: str) -> str:
+    """--set's argparse type: FIELD=VALUE of a Config field and its type, kept as typed."""
+    try:
+        config_overrides([pair])
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return pair
+
+
+def parser() -> argparse.ArgumentParser:
+    """train.py's flags, each value checked as it is parsed (cli.py)."""
+    from tasks import TASKS
+
+    tasks = cli.comma_list(cli.one_of(TASKS, "task"), "task")
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--tiny", action="store_const", const="tiny", dest="preset")
+    size.add_argument("--full", action="store_const", const="full", dest="preset")
+    # --tasks stays text: run names, checkpoints' args and config.json hold it so.
+    p.add_argument("--tasks", default="peg", type=lambda text: ",".join(tasks(text)),
+                   help="comma-separated, e.g. peg,lift")
+    p.add_argument("--variant", default="full", type=cli.one_of(VARIANTS, "variant"))
+    p.add_argument("--steps", type=cli.positive_int)
+    p.add_argument("--episodes", type=cli.positive_int, help="demos per task")
+    p.add_argument("--batch-size", type=cli.positive_int, help="global batch")
+    p.add_argument("--lr", type=cli.positive_float)
+    p.add_argument("--vae-steps", type=cli.nonnegative_int,
+                   help="VAE stand-in pretraining steps")
+    p.add_argument("--vae-phi", type=cli.number(float, 0),
+                   help="weight of Phi's SmoothL1 in the VAE's loss")
+    p.add_argument("--vae", metavar="PATH", type=cli.existing_path, help="a VAE stand-in state "
+                   "dict to freeze, instead of pretraining one")
+    p.add_argument("--init-from", metavar="PATH", type=cli.existing_path, help="a Wan2.2-TI2V-5B "
+                   "WanModel state dict (.pt, .safetensors or a folder of shards), or a run's "
+                   "ckpt.pt, whose backbone starts this run (a visually pretrained start, as in "
+                   "the paper)")
+    p.add_argument("--seed", type=cli.nonnegative_int, default=SEED)
+    p.add_argument("--name", help="run name (default: <tasks>-<variant>-<preset>)")
+    p.add_argument("--resume", action="store_true", help="continue runs/<name>/ckpt.pt")
+    p.add_argument("--stop-after", type=cli.positive_int,
+                   help="stop (as if killed) after this many steps")
+    p.add_argument("--ckpt-every", type=cli.positive_int, default=500)
+    p.add_argument("--log-every", type=cli.positive_int, default=10)
+    p.add_argument("--dtype", default="auto", choices=["auto", "float32", "bfloat16"],
+                   help="autocast dtype; auto: bf16 on CUDA, on a CPU only where a timed step "
+                        "runs faster in it (an AVX2 CPU emulates bf16 matmuls 100x slower)")
+    p.add_argument("--threads", type=cli.positive_int, help="CPU threads per process (default: "
+                   "torch's, all cores); 1 for runs side by side (bench.py model compares 1 and "
+                   "2)")
+    p.add_argument("--fsdp", action="store_true", help="FSDP2 fully_shard instead of DDP")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   type=config_field, help="override a Config field, e.g. --set latent_channels=16")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu",
+                   choices=["cpu", "cuda"])
+    return p
+
+
 def setup(argv=None) -> tuple:
     """Everything a run starts from, checked before any demo, VAE or model work: (args, cfg,
     the checkpoint to resume or None, read_init's answer for --init-from or None). A bad value,
@@ -696,11 +697,12 @@ def setup(argv=None) -> tuple:
     if args.batch_size % world:
         p.error(f"argument --batch-size: {args.batch_size} does not divide by the {world} "
                 f"processes")
-    if args.device == "cuda" and not torch.cuda.is_available():
+    on_cuda = args.device == "cuda"
+    if on_cuda and not torch.cuda.is_available():
         p.error("argument --device: 'cuda', but torch finds no CUDA device")
     try:
-        cfg = Config.preset(args.preset, variant=args.variant, grad_checkpoint=args.device ==
-                            "cuda", **config_overrides(args.set))
+        cfg = Config.preset(args.preset, variant=args.variant, grad_checkpoint=on_cuda,
+                            **config_overrides(args.set))
     except ValueError as err:  # the preset and the variant are valid: the --set values are not
         cli.refuse(p, ValueError(f"argument --set: {' '.join(args.set)}: {err}"))
     ckpt_path = os.path.join(RUN_DIR, args.name, "ckpt.pt")
