@@ -1,8 +1,10 @@
 """Token groups, the block-causal teacher-forcing mask, VideoClean and the touch-aware bias.
 
-Block 0 is the clean condition (latent frame 0 and the current state); blocks 1..C are the
-future. As in DreamZero's teacher forcing, the sequence holds clean copies of blocks 0..C-1 (the
-observed past) and noisy copies of blocks 1..C, each grouped by modality and ordered by block:
+Blocks are numbered as in the README's "Indexing and time": block 0 is the clean condition
+(latent frame 0); blocks 1..C are the causal blocks, each with its video and touch latents, its
+actions and one state token (the state at the block's anchor u_c). As in DreamZero's teacher
+forcing, the sequence holds clean copies of blocks 0..C-1 (the observed past) and noisy copies
+of blocks 1..C, grouped by modality and ordered by block:
 
     [clean video] [clean touch] | [noisy video] [noisy touch] [action] [state]
 

@@ -28,7 +28,8 @@ import envs
 from attention import attend, logit_mask
 from tactile_wam import Config, TactileWAM
 from tasks import TASKS, make
-from train import count_parameters, example_batch, load_checkpoint, model_from_checkpoint
+from data import example_batch
+from train import count_parameters, load_checkpoint, model_from_checkpoint
 
 GPU_DEPTHS = (1, 2, 4, 8, 12, 16, 20, 24, 28, 30)  # tried in turn until one runs out of memory
 SHARDS = 8  # GPUs of train.py --fsdp (App. B: 8 GPUs x micro-batch 1)

@@ -29,7 +29,8 @@ import cli
 import plots
 from proxy import phi
 from tactile_wam import normalize
-from train import DEFAULT_WEIGHTS, RUN_DIR, load_checkpoint, model_from_checkpoint, tokenize
+from data import tokenize
+from train import DEFAULT_WEIGHTS, RUN_DIR, load_checkpoint, model_from_checkpoint
 
 TOUCH_INPUTS = ("observed", "frozen", "swapped", "rest")  # what the model is shown (--touch)
 EVAL_SEED_BASE = 7_000_000  # trial i resets with seed EVAL_SEED_BASE + i; demos never use these
@@ -212,7 +213,7 @@ class WAMPolicy:
     """
 
     def __init__(self, model, instruction: str, execute: int | None = None,
-                 steps: int | None = None, use_cache: bool = True, decode: bool = False,
+                 steps: int | None = None, decode: bool = False,
                  noise_scale: float = 1.0, touch: str = "observed"):
         if touch not in TOUCH_INPUTS:
             raise ValueError(f"touch must be one of {TOUCH_INPUTS}, got {touch!r}")
@@ -223,9 +224,9 @@ class WAMPolicy:
         if not 1 <= self.execute <= self.k:
             raise ValueError(f"execute must be in 1..{self.k} (actions per chunk), "
                              f"got {self.execute}")
-        self.stride = max(1, cfg.actions_per_block // cfg.frames_per_block)
+        self.stride = cfg.stride
         self.span = self.stride * cfg.frames_per_block  # control steps per block
-        self.steps, self.use_cache, self.decode = steps, use_cache, decode
+        self.steps, self.decode = steps, decode
         self.noise_scale = noise_scale  # times the initial noise; 0 integrates from the mean
         self.touch = touch
         self.text = tokenize([instruction], cfg.text_len)
@@ -499,7 +500,7 @@ def plan_together(policies: list):
         noise = {k: first.noise_scale * torch.cat([n[k] for n in noises]) for k in noises[0]}
         onednn, torch.backends.mkldnn.enabled = torch.backends.mkldnn.enabled, False
         try:
-            out = first.model.sample(ctx, block, steps=first.steps, use_cache=first.use_cache,
+            out = first.model.sample(ctx, block, steps=first.steps,
                                      noise=noise)
         finally:
             torch.backends.mkldnn.enabled = onednn

@@ -170,8 +170,8 @@ def attention_cells(model) -> dict:
 
     allowed: (N, N) bool, True where query row q may read key column k (`model.allowed`);
     biased: (N, N) bool, where the touch-aware bias b_c is added to the logits
-    (eq:biased_attention): the nonzero cells of attention.bias_matrix for b = 1, none where the
-    variant has no bias; block: (N,) each token's block; runs: [(label, slice)], the token
+    (eq:biased_attention): the cells that attention.logit_mask changes for b = 1, none where
+    the variant has no bias; block: (N,) each token's block; runs: [(label, slice)], the token
     groups in sequence order, "clean" / "noisy" for a group that has both copies.
     """
     import torch
@@ -182,7 +182,9 @@ def attention_cells(model) -> dict:
     allowed = model.allowed.cpu().numpy()
     biased = np.zeros_like(allowed)
     if model.cfg.parts.touch_bias:
-        biased = (attn.bias_matrix(layout, torch.ones(1, model.cfg.blocks))[0] != 0).numpy()
+        plain = attn.logit_mask(layout, model.allowed.cpu())
+        with_bias = attn.logit_mask(layout, model.allowed.cpu(), torch.ones(1, model.cfg.blocks))
+        biased = (with_bias != plain)[0, 0].numpy()
     clean = {g for g, c, _ in layout.runs if c}
     both = clean & {g for g, c, _ in layout.runs if not c}
     runs = [(("clean " if c else "noisy ") * (g in both) + attn.GROUP_NAMES[g], s)

@@ -50,8 +50,9 @@ def phi(prev: torch.Tensor, cur: torch.Tensor, eps: float = 1e-6) -> torch.Tenso
 
 
 def transition_proxy(frames: torch.Tensor, blocks: int) -> torch.Tensor:
-    """eq:appendix_proxy_sequence: frames (B, 1 + C n, 3, H, W) -> (B, C, n, 6), block c
-    holding Phi(I_{u_c}, I_{u_c + 1}), ..., Phi(I_{u_c + n - 1}, I_{u_c + n})."""
+    """eq:appendix_proxy_sequence: frames (B, 1 + C n, 3, H, W) -> F* (B, C, n, 6), column
+    c - 1 holding block c's Phi(I_{u_c}, I_{u_c + 1}), ..., Phi(I_{u_c + n - 1}, I_{u_c + n})
+    with u_c = (c - 1) n (the README's indexing)."""
     f = phi(frames[:, :-1], frames[:, 1:])  # (B, blocks * n, 6)
     return f.unflatten(1, (blocks, -1))
 
@@ -69,7 +70,9 @@ def predicted_proxy(vae, zt: torch.Tensor, x0_hat: torch.Tensor, blocks: int,
     lpb, n, b = latents_per_block, 4 * latents_per_block, zt.shape[0]
     with torch.no_grad():
         observed, context = vae.decode_with_context(zt[:, :, :1 + (blocks - 1) * lpb])
-    anchors = [c * n for c in range(blocks)]  # u_c, the last observed frame before block c
+    anchors = [(c - 1) * n for c in range(1, blocks + 1)]  # u_c, the last frame before block c
+    # Each causal conv continues from its input frames u_c - 1 and u_c; decode_with_context's
+    # inputs start with two zero frames, so frame f sits at index f + 2.
     context = [torch.cat([h[:, :, u + 1 : u + 3] for u in anchors]) for h in context]
     x0_blocks = x0_hat.unflatten(2, (blocks, lpb)).movedim(2, 0).flatten(0, 1)  # (C B, z, L, ..)
     predicted = vae.decode_next(x0_blocks, context).unflatten(0, (blocks, b))  # (C, B, 3, n, ..)
@@ -80,9 +83,11 @@ def predicted_proxy(vae, zt: torch.Tensor, x0_hat: torch.Tensor, blocks: int,
 
 def observed_proxy(frames: torch.Tensor, prev_frame: torch.Tensor, blocks: int,
                    frames_per_block: int) -> torch.Tensor:
-    """eq:observed_force (eq:appendix_observed_proxy): Phi(I_{u_c - n}, I_{u_c}) -> (B, C, 6) from
-    frames (B, T, 3, H, W) with anchors u_c = (c - 1) n, n = frames_per_block (T >= 1 + (C - 1) n),
-    and prev_frame (B, 3, H, W), the frame n steps before frame 0."""
+    """eq:observed_force (eq:appendix_observed_proxy): F_obs (B, C, 6), column c - 1 holding
+    block c's Phi(I_{u_c - n}, I_{u_c}), anchors u_c = (c - 1) n, n = frames_per_block, from
+    frames (B, T, 3, H, W) (T >= 1 + (C - 1) n) and prev_frame (B, 3, H, W), the frame n frames
+    before frame 0. The paper pairs "the previous and current policy-calling instants"; the
+    policy replans every `execute` actions, but the cue spans a block (README, departures)."""
     n = frames_per_block
     anchors = frames[:, 0 : (blocks - 1) * n + 1 : n]  # (B, blocks, 3, H, W)
     earlier = torch.cat([prev_frame[:, None], anchors[:, :-1]], dim=1)

@@ -476,15 +476,15 @@ def misalignment(tasks, pairs=5000, seed=42, episodes=200, out_dir=RESULTS_DIR):
     """Sec. 5's pixel-contact misalignment: over `pairs` consecutive frame pairs of demos
     (drawn evenly over the tasks), how RGB pixel change and ||Phi|| track the simulator's
     contact change (summed normal force, slip and shear change of both pads)."""
+    import data
     import plots
-    import train
     from eval import unit
     from proxy import phi
 
     rng = np.random.default_rng(seed)
     rows = []
     for k, task in enumerate(tasks):
-        eps = train.demos(task, episodes, seed, (32, 64))
+        eps = data.demos(task, episodes, seed, (32, 64))
         cand = [(e, t) for e in eps for t in range(len(e["rgb"]) - 1)]
         share = pairs // len(tasks) + (k < pairs % len(tasks))  # all `pairs`, evenly
         for i in rng.permutation(len(cand))[:share]:

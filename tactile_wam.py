@@ -137,6 +137,11 @@ class Config:
         return 4 * self.latents_per_block
 
     @property
+    def stride(self) -> int:
+        """Control steps per frame (full 3, tiny 1): a block's actions span its frames."""
+        return self.actions_per_block // self.frames_per_block
+
+    @property
     def frames(self) -> int:
         return 1 + self.blocks * self.frames_per_block
 
@@ -706,7 +711,7 @@ class TactileWAM(WanDiT):
         return noise
 
     def loss(self, batch: dict, generator=None, noise: dict | None = None) -> tuple:
-        """eq:total_loss (eq:appendix_model_objective) on a batch, keys as train.batch_spec ->
+        """eq:total_loss (eq:appendix_model_objective) on a batch, keys as data.batch_spec ->
         (loss, logs of each term), in the paper's steps: the noisy inputs, one pass of the
         denoiser, the flow-matching losses, the proxy loss."""
         b = batch["video"].shape[0]

@@ -21,7 +21,8 @@ from tactile_wam import (PRESETS, VARIANTS, CausalVAE, Config, FlowSchedule, Tac
                          euler_step, interpolate, mosaic, normalize, patchify,
                          predict_x0, rope_angles, unnormalize, unpatchify, vae_input,
                          velocity_target)
-from train import check_batch, count_parameters, example_batch
+from data import check_batch, example_batch
+from train import count_parameters
 
 # ----------------------------------------------------------------------------- proxy Phi
 
@@ -330,6 +331,20 @@ def test_schedule_weights_are_dreamzeros():
     assert sched.weights[0] == 0 and 2.07 < sched.weights.max() < 2.09  # sigma = 1 gets none
 
 
+def test_levels_are_uniform_over_the_shifted_sigmas():
+    # A departure the README lists: App. B draws t over 1000 levels; which density is silent.
+    # Here every level is equally likely, so sigma follows the shifted grid (level 0: noise).
+    cfg = Config.preset("tiny", shift=5.0)
+    model = TactileWAM(cfg)
+    levels = model.draw_noise(20000, torch.Generator().manual_seed(0))["level"]
+    counts = torch.bincount(levels.flatten(), minlength=1000).float()
+    assert levels.min() == 0 and levels.max() == 999 and len(counts) == 1000
+    assert counts.std() / counts.mean() < 0.25  # 40 draws a level: a Poisson spread of 0.16
+    s = torch.linspace(1, 0, 1001)[:-1]
+    torch.testing.assert_close(model.schedule.sigmas, 5 * s / (1 + 4 * s))
+    assert model.schedule.sigmas[0] == 1.0  # level 0 is pure noise
+
+
 def test_normalization_round_trip_and_zero_range():
     q01, q99 = torch.tensor([0.0, -2.0, 1.0]), torch.tensor([1.0, 2.0, 1.0])
     x = torch.tensor([[0.25, 1.0, 7.0], [5.0, -9.0, 1.0]])
@@ -341,7 +356,7 @@ def test_normalization_round_trip_and_zero_range():
 def test_normalization_is_fitted_on_all_episodes_pooled():
     """App. B: the 1st / 99th percentiles of all episodes' steps pooled (episodes of unequal
     length and range), 0 and 0 on padding; a constant dim gets q01 = q99 and keeps its value."""
-    from train import fit_normalization
+    from data import fit_normalization
 
     rng = np.random.default_rng(0)
     mask = np.array([True] * 6 + [False, True])  # dim 6 pads
@@ -721,7 +736,10 @@ RECIPE_LOSSES = """
 import json, zlib
 import torch
 from tactile_wam import VARIANTS, Config, TactileWAM
-from train import example_batch
+try:
+    from data import example_batch
+except ImportError:  # before data.py left train.py
+    from train import example_batch
 
 RECIPE = dict(touch_dropout=0.1, touch_warmup=1.0, lambda_tactile=0.1, proxy_normalized=True)
 out = {}
@@ -878,11 +896,11 @@ def test_checkpoint_keys_are_those_of_e5ff1a1(variant, digest):
 
 
 def test_proxy_spread_is_the_std_of_each_of_phis_numbers():
-    import train
+    from data import proxy_spread
 
     f = torch.randn(5, 2, 4, 6, generator=torch.Generator().manual_seed(0)) * torch.arange(1, 7)
-    assert torch.allclose(train.proxy_spread(f), f.reshape(-1, 6).std(0))
-    assert train.proxy_spread(torch.zeros(3, 1, 1, 6)).min() > 0  # never a division by zero
+    assert torch.allclose(proxy_spread(f), f.reshape(-1, 6).std(0))
+    assert proxy_spread(torch.zeros(3, 1, 1, 6)).min() > 0  # never a division by zero
 
 
 def test_vae_phi_term_is_phi_of_consecutive_frames_on_touch_clips_only(monkeypatch, tmp_path):
@@ -983,14 +1001,13 @@ def test_touch_warmup_hides_all_touch_first_then_falls_linearly_to_touch_dropout
     assert hasattr(TactileWAM(Config.preset("tiny", touch_warmup=0.5)), "no_contact")
 
 
-def test_dtype_is_fp32_where_the_cpu_lacks_native_bf16(monkeypatch):
+def test_dtype_is_fp32_on_a_cpu_and_bf16_on_cuda():
     import train
 
-    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
     cpu = torch.device("cpu")
-    assert train.compute_dtype("auto", None, None, 8, cpu) == torch.float32
-    assert train.compute_dtype("bfloat16", None, None, 8, cpu) == torch.bfloat16
-    assert train.compute_dtype("auto", None, None, 8, torch.device("cuda")) == torch.bfloat16
+    assert train.compute_dtype("auto", cpu) == torch.float32
+    assert train.compute_dtype("bfloat16", cpu) == torch.bfloat16
+    assert train.compute_dtype("auto", torch.device("cuda")) == torch.bfloat16
 
 
 def test_precomputed_touch_targets_give_the_same_loss():
@@ -1895,33 +1912,33 @@ def test_interrupted_collection_resumes_to_the_same_files(tmp_path, monkeypatch)
 
 
 def test_corrupt_demo_names_the_file_and_recollects_after_deleting(workdir):
-    import train
+    from data import demos
 
-    eps = train.demos("peg", 2, 0, (32, 64))
+    eps = demos("peg", 2, 0, (32, 64))
     path = workdir / "data" / f"peg-v{envs.VERSION}-2ep-seed0-32x64" / "peg_00001.npz"
     data = path.read_bytes()
     for broken in (data[: len(data) // 2], b"not a zip file"):
         path.write_bytes(broken)
         with pytest.raises(ValueError, match="peg_00001.npz is truncated or corrupt.*delete it"):
-            train.demos("peg", 2, 0, (32, 64))
+            demos("peg", 2, 0, (32, 64))
     path.unlink()
-    again = train.demos("peg", 2, 0, (32, 64))
+    again = demos("peg", 2, 0, (32, 64))
     np.testing.assert_array_equal(again[1]["tactile"], eps[1]["tactile"])
 
 
 def test_demo_of_another_task_or_size_is_refused(workdir):
     import shutil
 
-    import train
+    from data import demos
 
-    train.demos("peg", 1, 0, (32, 64))
+    demos("peg", 1, 0, (32, 64))
     v = envs.VERSION
     shutil.copytree(f"data/peg-v{v}-1ep-seed0-32x64", f"data/lift-v{v}-1ep-seed0-32x64")
     with pytest.raises(ValueError, match="peg_00000.npz is not of task 'lift'"):
-        train.demos("lift", 1, 0, (32, 64))
+        demos("lift", 1, 0, (32, 64))
     shutil.copytree(f"data/peg-v{v}-1ep-seed0-32x64", f"data/peg-v{v}-1ep-seed0-64x128")
     with pytest.raises(ValueError, match=r"rgb frames of \(32, 64\).*asks for \(64, 128\)"):
-        train.demos("peg", 1, 0, (64, 128))
+        demos("peg", 1, 0, (64, 128))
 
 
 def _bad_numbers(flags, values):
@@ -2150,7 +2167,9 @@ def test_attention_mask_figure_marks_the_cells_of_the_touch_bias(workdir):
     with torch.device("meta"):
         model, naive = (TactileWAM(Config.preset("tiny", variant=v)) for v in ("full", "naive"))
     cells = plots.attention_cells(model)
-    bias = attn.bias_matrix(model.layout, torch.ones(1, model.cfg.blocks))[0]
+    ones = torch.ones(1, model.cfg.blocks)
+    bias = (attn.logit_mask(model.layout, model.allowed, ones) - attn.logit_mask(
+        model.layout, model.allowed)).nan_to_num()[0, 0]  # -inf - -inf where masked
     assert cells["biased"].any() and np.array_equal(cells["biased"], (bias != 0).numpy())
     assert np.array_equal(cells["allowed"], model.allowed.numpy())
     assert (cells["allowed"] | ~cells["biased"]).all()  # the bias lands on readable logits
@@ -2517,7 +2536,7 @@ def test_episodes_leave_a_learned_policy_time(name):
 
 
 def test_windows_frame_valid_is_what_each_batch_says():
-    import train
+    from data import Windows, fit_normalization
 
     cfg = Config.preset("tiny")
     rng = np.random.default_rng(0)
@@ -2531,8 +2550,8 @@ def test_windows_frame_valid_is_what_each_batch_says():
                 "state": rng.normal(size=(n, cfg.action_dim)).astype(np.float32),
                 "instruction": "insert the peg"}
     episodes = [episode(5), episode(12)]
-    stats = train.fit_normalization(episodes)
-    data = train.Windows(episodes, cfg, stats, cfg.text_len)
+    stats = fit_normalization(episodes)
+    data = Windows(episodes, cfg, stats, cfg.text_len)
     valid = data.frame_valid()
     assert valid.shape == (len(data), cfg.frames) and not valid.all() and valid.any()
     assert torch.equal(valid, data.batch(range(len(data)))["frame_valid"])
