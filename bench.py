@@ -100,11 +100,11 @@ def step_stats(cfg, device, amp, batch_size: int, repeats: int) -> dict:
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-5,
                             betas=(0.95, 0.999), fused=True)
     batch = example_batch(cfg, batch_size)
-    noise = model.draw_noise(batch_size, torch.Generator().manual_seed(0))
+    draws = model.draws(batch_size, torch.Generator().manual_seed(0))
 
     def step():  # train.py's order: the last step's gradients live through this forward
         with amp:
-            loss, _ = model.loss(batch, noise=noise)
+            loss, _ = model.loss(batch, draws=draws)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -126,7 +126,7 @@ def policy_stats(cfg, device, amp, repeats: int) -> dict:
     obs = {"video": batch["video"][:, :seen], "tactile": batch["tactile"][:, :seen],
            "tactile_prev": batch["tactile_prev"], "state": batch["state"][:, block - 1],
            "text_tokens": batch["text_tokens"]}
-    noise = model.draw_noise(1, torch.Generator().manual_seed(0), sampling=True)
+    noise = model.noise(1, generator=torch.Generator().manual_seed(0))
 
     from test_all import uncached_sample  # the reference the cache is tested against
 

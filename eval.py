@@ -493,7 +493,7 @@ def plan_together(policies: list):
     for block, members in groups.items():
         first = members[0][0]
         ctxs = [c for _, c in members]
-        noises = [first.model.draw_noise(1, p.generator, sampling=True) for p, _ in members]
+        noises = [first.model.noise(1, generator=p.generator) for p, _ in members]
         pad = PLAN_ROWS - len(members)
         ctxs, noises = ctxs + ctxs[:1] * pad, noises + noises[:1] * pad
         ctx = {k: torch.cat([c[k] for c in ctxs]) for k in ctxs[0]}

@@ -252,7 +252,7 @@ def reliance(ckpt_path, pairs, seed=0):
         policy.reset(noise_seed)
         policy.obs = frames
         block, ctx = policy.context()
-        noise = model.draw_noise(1, policy.generator, sampling=True)
+        noise = model.noise(1, generator=policy.generator)
         out = model.sample(ctx, block, noise=noise)
         return out["action"][0, :, dims].numpy()
 

@@ -684,57 +684,61 @@ class TactileWAM(WanDiT):
         return {"tactile_proxy": proxy.transition_proxy(unit, c),
                 "touch_bias": self.block_bias(unit, tactile_prev, c)}
 
-    def forward(self, batch: dict, generator=None, noise: dict | None = None) -> tuple:
+    def forward(self, batch: dict, generator=None, draws: dict | None = None) -> tuple:
         """forward(batch) -> (loss, logs), so DDP and FSDP wrappers see the training call."""
-        return self.loss(batch, generator, noise)
+        return self.loss(batch, generator, draws)
 
-    def draw_noise(self, batch_size: int, generator=None, sampling: bool = False,
-                   progress: float = 1.0) -> dict:
-        """eq:appendix_flow_training's draws (CPU): a level per block, noise of video, action and
-        touch; `sampling`: one sampled block's initial noise alone. generator: one, or
-        train.noise_streams(); apart from loss(), so data-parallel ranks slice the global draws.
-        progress: the fraction of training done, for touch dropout's schedule."""
-        cfg, c = self.cfg, 1 if sampling else self.cfg.blocks
+    def draws(self, batch_size: int, generator=None, progress: float = 1.0) -> dict:
+        """eq:appendix_flow_training's random draws of a training batch (CPU): a level per
+        block (B, C), the noises of video, action and touch, and touch dropout's `touch_keep`
+        (B,) at `progress`, the fraction of training done. generator: one, or
+        train.noise_streams(); drawn apart from loss(), so data-parallel ranks slice them."""
         streams = generator if isinstance(generator, dict) else defaultdict(lambda: generator)
-        lat = (batch_size, cfg.latent_channels, c * cfg.latents_per_block)
-        noise = {} if sampling else {"level": torch.randint(
-            0, cfg.train_levels, (batch_size, cfg.blocks), generator=streams["level"])}
-        shapes = {"video": (*lat, *cfg.latent_hw(cfg.image_size)),
-                  "action": (batch_size, c * cfg.actions_per_block, cfg.action_dim),
-                  "tactile": (*lat, *cfg.latent_hw(cfg.tactile_size))}
-        for key in shapes if cfg.parts.tactile else ("video", "action"):
-            noise[key] = torch.randn(shapes[key], generator=streams[key])
-        if cfg.drops_touch and not sampling:
-            # Its own stream keeps the other draws put; its draws are the same at any P.
+        cfg = self.cfg
+        draws = {"level": torch.randint(0, cfg.train_levels, (batch_size, cfg.blocks),
+                                        generator=streams["level"]),
+                 **self.noise(batch_size, cfg.blocks, streams)}
+        if cfg.drops_touch:  # its own stream keeps the other draws put, the same at any P
             u = torch.rand(batch_size, generator=streams["touch"])
-            noise["touch_keep"] = u >= cfg.touch_hidden_at(progress)
-        return noise
+            draws["touch_keep"] = u >= cfg.touch_hidden_at(progress)
+        return draws
 
-    def loss(self, batch: dict, generator=None, noise: dict | None = None) -> tuple:
+    def noise(self, batch_size: int, blocks: int = 1, generator=None) -> dict:
+        """Gaussian noise of `blocks` blocks' video, action and touch: a sampled block's start."""
+        streams = generator if isinstance(generator, dict) else defaultdict(lambda: generator)
+        cfg = self.cfg
+        lat = (batch_size, cfg.latent_channels, blocks * cfg.latents_per_block)
+        shapes = {"video": (*lat, *cfg.latent_hw(cfg.image_size)),
+                  "action": (batch_size, blocks * cfg.actions_per_block, cfg.action_dim),
+                  "tactile": (*lat, *cfg.latent_hw(cfg.tactile_size))}
+        return {key: torch.randn(shapes[key], generator=streams[key])
+                for key in (shapes if cfg.parts.tactile else ("video", "action"))}
+
+    def loss(self, batch: dict, generator=None, draws: dict | None = None) -> tuple:
         """eq:total_loss (eq:appendix_model_objective) on a batch, keys as data.batch_spec ->
         (loss, logs of each term), in the paper's steps: the noisy inputs, one pass of the
         denoiser, the flow-matching losses, the proxy loss."""
         b = batch["video"].shape[0]
-        noise = {k: v.to(self.device) for k, v in (noise or self.draw_noise(b, generator)).items()}
-        inputs, targets, touch = self.noisy_inputs(batch, noise)
-        sigma = self.schedule.sigmas[noise["level"]]  # (B, C)
+        draws = {k: v.to(self.device) for k, v in (draws or self.draws(b, generator)).items()}
+        inputs, targets, touch = self.noisy_inputs(batch, draws)
+        sigma = self.schedule.sigmas[draws["level"]]  # (B, C)
         bias = touch.get("touch_bias") if self.cfg.parts.touch_bias else None
         v = self.denoise(self.layout, inputs, self.layout.levels(sigma * self.cfg.train_levels),
                          self.text_context(batch["text_tokens"].to(self.device)), self.rope,
                          attn.logit_mask(self.layout, self.allowed, bias))
-        weight = self.schedule.weights[noise["level"]]  # (B, C)
-        losses = {k: weighted_mse(v[k], velocity_target(x0, noise[k]), weight, valid,
+        weight = self.schedule.weights[draws["level"]]  # (B, C)
+        losses = {k: weighted_mse(v[k], velocity_target(x0, draws[k]), weight, valid,
                                   self.cfg.blocks) for k, (x0, valid) in targets.items()}
         if self.cfg.parts.proxy_loss:
             losses["proxy"] = self.proxy_term(inputs["tactile"], v["tactile"], sigma, touch)
         return total_loss(losses, self.cfg)
 
-    def noisy_inputs(self, batch: dict, noise: dict) -> tuple:
+    def noisy_inputs(self, batch: dict, draws: dict) -> tuple:
         """eq:flow_path with one level per causal block, shared by its video, touch and actions.
         Returns the denoiser's inputs, the targets {name: (x0, valid)} and the observed touch
         (F* `tactile_proxy`, b_c `touch_bias`, the latents `zt`, `frame_valid`)."""
         cfg, dev, b = self.cfg, self.device, batch["video"].shape[0]
-        c, lpb, sigma = cfg.blocks, cfg.latents_per_block, self.schedule.sigmas[noise["level"]]
+        c, lpb, sigma = cfg.blocks, cfg.latents_per_block, self.schedule.sigmas[draws["level"]]
         s_lat = sigma.repeat_interleave(lpb, dim=1)[:, None, :, None, None]  # (B, 1, C L, 1, 1)
         s_act = sigma.repeat_interleave(cfg.actions_per_block, dim=1)[..., None]  # (B, K, 1)
         frame_valid = batch.get("frame_valid", torch.ones(b, cfg.frames, dtype=torch.bool)).to(dev)
@@ -743,8 +747,8 @@ class TactileWAM(WanDiT):
         n_past = 1 + (c - 1) * lpb  # latent frames of the clean blocks 0..C-1
         zv, action = self.latents(batch, "video"), batch["action"].to(dev)
         inputs = {"clean_video": zv[:, :, :n_past],
-                  "video": interpolate(zv[:, :, 1:], noise["video"], s_lat),
-                  "action": interpolate(action, noise["action"], s_act),
+                  "video": interpolate(zv[:, :, 1:], draws["video"], s_lat),
+                  "action": interpolate(action, draws["action"], s_act),
                   "state": batch["state"].to(dev)}
         targets = {"video": (zv[:, :, 1:], latent_valid),
                    "action": (action, batch["action_mask"].to(dev))}
@@ -752,12 +756,12 @@ class TactileWAM(WanDiT):
             return inputs, targets, {}
         zt = self.latents(batch, "tactile")
         inputs.update(clean_tactile=zt[:, :, :n_past],
-                      tactile=interpolate(zt[:, :, 1:], noise["tactile"], s_lat))
+                      tactile=interpolate(zt[:, :, 1:], draws["tactile"], s_lat))
         targets["tactile"] = (zt[:, :, 1:], latent_valid)
         touch = ({k: batch[k].to(dev) for k in ("tactile_proxy", "touch_bias")} if "touch_bias"
                  in batch else self.touch_targets(batch["tactile"], batch["tactile_prev"]))
-        if self.training and "touch_keep" in noise:  # touch dropout trains only
-            inputs["touch_keep"] = noise["touch_keep"]
+        if self.training and "touch_keep" in draws:  # touch dropout trains only
+            inputs["touch_keep"] = draws["touch_keep"]
         return inputs, targets, {**touch, "zt": zt, "frame_valid": frame_valid}
 
     def proxy_term(self, x_s: torch.Tensor, v: torch.Tensor, sigma: torch.Tensor,
@@ -790,7 +794,7 @@ class TactileWAM(WanDiT):
         caches = self.prefill(layout.select(slice(None, n)), past, text_kv, rope[:, :n],
                               mask[:, :, :n, :n])
         x = {k: v.to(self.device) for k, v in
-             (noise or self.draw_noise(b, generator, sampling=True)).items()}
+             (noise or self.noise(b, 1, generator)).items()}
         x = self.euler_loop(layout.select(slice(n, None)), x, obs["state"].to(self.device),
                             text_kv, rope[:, n:], mask[:, :, n:], steps, caches)
         return {"video": x["video"], "tactile": x.get("tactile"),

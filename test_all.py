@@ -336,7 +336,7 @@ def test_levels_are_uniform_over_the_shifted_sigmas():
     # Here every level is equally likely, so sigma follows the shifted grid (level 0: noise).
     cfg = Config.preset("tiny", shift=5.0)
     model = TactileWAM(cfg)
-    levels = model.draw_noise(20000, torch.Generator().manual_seed(0))["level"]
+    levels = model.draws(20000, torch.Generator().manual_seed(0))["level"]
     counts = torch.bincount(levels.flatten(), minlength=1000).float()
     assert levels.min() == 0 and levels.max() == 999 and len(counts) == 1000
     assert counts.std() / counts.mean() < 0.25  # 40 draws a level: a Poisson spread of 0.16
@@ -578,7 +578,7 @@ def uncached_sample(model, obs, block, steps=None, noise=None, generator=None):
     dev = model.device
     text_kv = model.text_keys_values(obs["text_tokens"].to(dev))
     x = {k: v.to(dev) for k, v in
-         (noise or model.draw_noise(bias.shape[0], generator, sampling=True)).items()}
+         (noise or model.noise(bias.shape[0], generator=generator)).items()}
     state = obs["state"].to(dev)[:, None]
     sigmas = model.schedule.inference_sigmas(steps or model.cfg.sample_steps).tolist()
     for s, s_next in zip(sigmas[:-1], sigmas[1:]):
@@ -624,21 +624,21 @@ def test_sample_returns_unnormalised_actions():
     torch.testing.assert_close(out["action"], (out["action_normalized"] + 1) * 2)
 
 
-def _fixed_noise(model, seed=0, batch_size=2):
-    return model.draw_noise(batch_size, torch.Generator().manual_seed(seed))
+def _fixed_draws(model, seed=0, batch_size=2):
+    return model.draws(batch_size, torch.Generator().manual_seed(seed))
 
 
 def test_proxy_weight_is_applied_exactly_once():
     cfg = Config.preset("tiny", lambda_tactile=0.7, lambda_proxy=3.0)
     torch.manual_seed(0)  # the model's init sets the proxy's size; unseeded, it fell below 1e-4
     model = _perturb(TactileWAM(cfg))
-    loss, logs = model.loss(example_batch(cfg), noise=_fixed_noise(model))
+    loss, logs = model.loss(example_batch(cfg), draws=_fixed_draws(model))
     expected = logs["video"] + logs["action"] + 0.7 * logs["tactile"] + 3.0 * logs["proxy"]
     assert loss.item() == pytest.approx(expected, rel=1e-6)
     assert logs["proxy"] > 1e-4  # large enough that a second 0.05 factor would show
     off = TactileWAM(Config.preset("tiny", variant="videoclean", lambda_proxy=3.0))
     off.load_state_dict(model.state_dict(), strict=False)
-    loss, logs = off.loss(example_batch(cfg), noise=_fixed_noise(model))
+    loss, logs = off.loss(example_batch(cfg), draws=_fixed_draws(model))
     assert loss.item() == pytest.approx(logs["video"] + logs["action"] + 0.1 * logs["tactile"],
                                         rel=1e-6)
 
@@ -654,12 +654,12 @@ def test_frames_past_the_episode_end_are_not_trained():
     for key in ("video", "tactile"):
         changed[key] = batch[key].clone()
         changed[key][:, end:] = 255 - changed[key][:, end:]
-    a = model.loss(batch, noise=_fixed_noise(model))[1]
-    b = model.loss(changed, noise=_fixed_noise(model))[1]
+    a = model.loss(batch, draws=_fixed_draws(model))[1]
+    b = model.loss(changed, draws=_fixed_draws(model))[1]
     for key in ("video", "tactile", "proxy", "action", "loss"):
         assert a[key] == b[key], key
     c = model.loss({k: v for k, v in changed.items() if k != "frame_valid"},
-                   noise=_fixed_noise(model))[1]
+                   draws=_fixed_draws(model))[1]
     assert c["video"] != a["video"] and c["tactile"] != a["tactile"]
 
 
@@ -667,10 +667,10 @@ def test_tactile_and_action_heads_read_the_block_output():
     cfg = Config.preset("tiny")
     model = _perturb(TactileWAM(cfg))
     batch = example_batch(cfg)
-    a = model.loss(batch, noise=_fixed_noise(model))[1]
+    a = model.loss(batch, draws=_fixed_draws(model))[1]
     with torch.no_grad():
         model.head.modulation.add_(1.0)  # Wan's video-head modulation only
-    b = model.loss(batch, noise=_fixed_noise(model))[1]
+    b = model.loss(batch, draws=_fixed_draws(model))[1]
     assert a["video"] != b["video"]
     assert a["tactile"] == b["tactile"] and a["action"] == b["action"]
 
@@ -678,10 +678,10 @@ def test_tactile_and_action_heads_read_the_block_output():
 def test_each_block_of_a_sample_is_noised_at_its_own_level():
     cfg = Config.preset("tiny", blocks=3)
     model = _perturb(TactileWAM(cfg))
-    levels = model.draw_noise(256, torch.Generator().manual_seed(0))["level"]  # (B, C)
+    levels = model.draws(256, torch.Generator().manual_seed(0))["level"]  # (B, C)
     assert levels.shape == (256, 3) and (levels[:, 0] != levels[:, 1]).float().mean() > 0.9
-    noise = _fixed_noise(model)
-    noise["level"] = torch.tensor([[0, 500, 999], [999, 0, 500]])
+    draws = _fixed_draws(model)
+    draws["level"] = torch.tensor([[0, 500, 999], [999, 0, 500]])
     seen, original = [], model.denoise
 
     def spy(layout, inputs, *args):
@@ -690,15 +690,15 @@ def test_each_block_of_a_sample_is_noised_at_its_own_level():
 
     model.denoise = spy
     batch = example_batch(cfg)
-    model.loss(batch, noise=noise)
+    model.loss(batch, draws=draws)
     zv = model.encode(batch["video"], cfg.image_size)[0][:, :, 1:]
-    sigma = model.schedule.sigmas[noise["level"]]  # (B, C); one latent frame a block
+    sigma = model.schedule.sigmas[draws["level"]]  # (B, C); one latent frame a block
     k = cfg.actions_per_block
     for c in range(cfg.blocks):
         s, f, a = sigma[:, c], slice(c, c + 1), slice(c * k, (c + 1) * k)
-        want = interpolate(zv[:, :, f], noise["video"][:, :, f], s.view(-1, 1, 1, 1, 1))
+        want = interpolate(zv[:, :, f], draws["video"][:, :, f], s.view(-1, 1, 1, 1, 1))
         torch.testing.assert_close(seen[0]["video"][:, :, f], want)
-        want = interpolate(batch["action"][:, a], noise["action"][:, a], s.view(-1, 1, 1))
+        want = interpolate(batch["action"][:, a], draws["action"][:, a], s.view(-1, 1, 1))
         torch.testing.assert_close(seen[0]["action"][:, a], want)
 
 
@@ -773,7 +773,7 @@ for variant in ("rgb", "naive", "videoclean", "full", "force_only", "bias_only")
         draws = {k: v for k, v in draws.items() if k not in ("tactile", "touch_keep")}
     for mode in ("eval", "train"):
         model.train(mode == "train")
-        logs = model.loss(example_batch(cfg), noise=draws)[1]
+        logs = model.loss(example_batch(cfg), None, draws)[1]  # older commits: noise=
         out[f"{variant}/{mode}"] = logs
 print(json.dumps(out))
 """
@@ -929,14 +929,14 @@ def test_vae_phi_term_is_phi_of_consecutive_frames_on_touch_clips_only(monkeypat
 def test_proxy_loss_is_on_phi_over_its_spread(monkeypatch):
     cfg = Config.preset("tiny")
     model = _perturb(TactileWAM(cfg))
-    batch, noise = example_batch(cfg), _fixed_noise(model)
+    batch, draws = example_batch(cfg), _fixed_draws(model)
     batch.update(model.touch_targets(batch["tactile"], batch["tactile_prev"]))
     seen, loss = [], proxy.proxy_loss
     monkeypatch.setattr(proxy, "proxy_loss", lambda *a: seen.append(a) or loss(*a))
-    _, raw = model.loss(batch, noise=noise)
+    _, raw = model.loss(batch, draws=draws)
     scale = torch.arange(1.0, 7.0)
     model.proxy_scale.copy_(scale)
-    _, logs = model.loss(batch, noise=noise)
+    _, logs = model.loss(batch, draws=draws)
     (raw_hat, raw_star, _), (f_hat, f_star, _) = seen
     assert torch.equal(raw_star, batch["tactile_proxy"])
     assert torch.equal(f_star, batch["tactile_proxy"] / scale)
@@ -969,17 +969,17 @@ def test_touch_dropout_draws_from_its_own_stream_and_trains_only():
         assert ia == ib and set(nb) - set(na) == {"touch_keep"}
         assert all(torch.equal(na[k], nb[k]) for k in na)
         assert 0.72 < nb["touch_keep"].float().mean() < 0.88  # P(keep) = 0.8
-    assert "touch_keep" not in dropped.draw_noise(2, sampling=True)
+    assert "touch_keep" not in dropped.noise(2)  # a sampled block's start
     cfg = Config.preset("tiny", touch_dropout=0.5)
     model = _perturb(TactileWAM(cfg))
-    batch, noise = example_batch(cfg), _fixed_noise(model)
-    noise["touch_keep"] = torch.tensor([False, False])
+    batch, draws = example_batch(cfg), _fixed_draws(model)
+    draws["touch_keep"] = torch.tensor([False, False])
     model.eval()  # an analysis of a trained model sees its touch
-    assert model.loss(batch, noise=noise)[1] == model.loss(
-        batch, noise={k: v for k, v in noise.items() if k != "touch_keep"})[1]
+    assert model.loss(batch, draws=draws)[1] == model.loss(
+        batch, draws={k: v for k, v in draws.items() if k != "touch_keep"})[1]
     model.train()
-    assert model.loss(batch, noise=noise)[1] != model.loss(
-        batch, noise={k: v for k, v in noise.items() if k != "touch_keep"})[1]
+    assert model.loss(batch, draws=draws)[1] != model.loss(
+        batch, draws={k: v for k, v in draws.items() if k != "touch_keep"})[1]
     for bad in (dict(touch_dropout=1.0), dict(touch_dropout=-0.1), dict(touch_warmup=1.5)):
         with pytest.raises(ValueError, match="touch_dropout|touch_warmup"):
             Config.preset("tiny", **bad)
@@ -1014,14 +1014,14 @@ def test_precomputed_touch_targets_give_the_same_loss():
     # train.py computes them once per window in chunks of 64; the loss recomputes them per batch.
     cfg = Config.preset("tiny")
     model = _perturb(TactileWAM(cfg))
-    batch, noise = example_batch(cfg, 4, seed=1), _fixed_noise(model, batch_size=4)
+    batch, draws = example_batch(cfg, 4, seed=1), _fixed_draws(model, batch_size=4)
     whole = model.touch_targets(batch["tactile"], batch["tactile_prev"])
     halves = [model.touch_targets(batch["tactile"][i:i + 2], batch["tactile_prev"][i:i + 2])
               for i in (0, 2)]
     for key, value in whole.items():
         assert torch.equal(value, torch.cat([h[key] for h in halves]))
-    _, logs = model.loss(batch, noise=noise)
-    _, logs_pre = model.loss({**batch, **whole}, noise=noise)
+    _, logs = model.loss(batch, draws=draws)
+    _, logs_pre = model.loss({**batch, **whole}, draws=draws)
     assert logs_pre == logs
 
 
@@ -1049,8 +1049,8 @@ def test_sample_velocity_equals_the_training_forward():
     cfg = Config.preset("tiny")
     model = _perturb(TactileWAM(cfg)).eval()
     batch = example_batch(cfg)
-    noise = _fixed_noise(model)
-    noise["level"][:] = 0  # sigma = 1: x_s is the noise itself, as at the first Euler step
+    draws = _fixed_draws(model)
+    draws["level"][:] = 0  # sigma = 1: x_s is the noise itself, as at the first Euler step
     captured = {}
     original = model.velocities
 
@@ -1061,14 +1061,14 @@ def test_sample_velocity_equals_the_training_forward():
 
     model.velocities = spy
     with torch.no_grad():
-        model.loss(batch, noise=noise)
+        model.loss(batch, draws=draws)
     model.velocities = original
     lpb, k = cfg.latents_per_block, cfg.actions_per_block
     obs = {"video": batch["video"][:, :1], "tactile": batch["tactile"][:, :1],
            "tactile_prev": batch["tactile_prev"], "state": batch["state"][:, 0],
            "text_tokens": batch["text_tokens"]}
-    start = {"video": noise["video"][:, :, :lpb], "tactile": noise["tactile"][:, :, :lpb],
-             "action": noise["action"][:, :k]}
+    start = {"video": draws["video"][:, :, :lpb], "tactile": draws["tactile"][:, :, :lpb],
+             "action": draws["action"][:, :k]}
     out = model.sample(obs, 1, steps=1, noise=start)  # one Euler step: x = eps - v
     train = captured["train"]
     torch.testing.assert_close(start["action"] - out["action_normalized"],
@@ -1091,7 +1091,7 @@ def test_touch_bias_reaches_the_attention_logits(monkeypatch):
     cfg = Config.preset("tiny")
     model = _perturb(TactileWAM(cfg))
     batch, masks = example_batch(cfg), _record_masks(monkeypatch)
-    model.loss(batch, noise=_fixed_noise(model))
+    model.loss(batch, draws=_fixed_draws(model))
     assert len(masks) == cfg.depth
     b = model.block_bias(model.encode(batch["tactile"], cfg.tactile_size)[1],
                          batch["tactile_prev"], cfg.blocks)
@@ -1105,7 +1105,7 @@ def test_touch_bias_reaches_the_attention_logits(monkeypatch):
     plain = TactileWAM(Config.preset("tiny", variant="videoclean"))
     plain.load_state_dict(model.state_dict(), strict=False)
     masks.clear()
-    plain.loss(batch, noise=_fixed_noise(model))
+    plain.loss(batch, draws=_fixed_draws(model))
     assert set(masks[0].unique().tolist()) == {0.0, float("-inf")}
 
 
@@ -1115,15 +1115,15 @@ def test_tiny_model_overfits_one_batch():
     model = TactileWAM(cfg)
     model.vae.freeze()
     batch = example_batch(cfg, batch_size=2)
-    noise = model.draw_noise(2, torch.Generator().manual_seed(0))  # one batch, one noise draw
+    draws = model.draws(2, torch.Generator().manual_seed(0))  # one batch, one draws draw
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-3)
-    first = model.loss(batch, noise=noise)[1]
+    first = model.loss(batch, draws=draws)[1]
     for _ in range(150):
-        loss, _ = model.loss(batch, noise=noise)
+        loss, _ = model.loss(batch, draws=draws)
         opt.zero_grad()
         loss.backward()
         opt.step()
-    last = model.loss(batch, noise=noise)[1]
+    last = model.loss(batch, draws=draws)[1]
     for key in ("video", "tactile", "action"):  # memorised: each term falls tenfold
         assert last[key] < 0.1 * first[key], key
 

@@ -225,7 +225,7 @@ def draw_step(streams: dict, model: TactileWAM, n_windows: int, batch_size: int,
     """One step's window indices and noise from separate streams (see noise_streams), a fraction
     `progress` of the way through training."""
     indices = torch.randint(n_windows, (batch_size,), generator=streams["index"]).tolist()
-    return indices, model.draw_noise(batch_size, streams, progress=progress)
+    return indices, model.draws(batch_size, streams, progress=progress)
 
 
 def param_groups(model: torch.nn.Module, weight_decay: float) -> list:
@@ -642,11 +642,11 @@ def main(argv=None):
     t_last, logged = time.time(), step
     stop_at = min(args.steps, step + args.stop_after) if args.stop_after else args.steps
     while step < stop_at:
-        indices, noise = draw_step(streams, model, len(data), args.batch_size, step / args.steps)
+        indices, draws = draw_step(streams, model, len(data), args.batch_size, step / args.steps)
         mine = slice(rank * local, (rank + 1) * local)  # every rank draws all, keeps its slice
         batch = data.batch(indices[mine])
         with autocast:
-            loss, logs = train_model(batch, noise={k: v[mine] for k, v in noise.items()})
+            loss, logs = train_model(batch, draws={k: v[mine] for k, v in draws.items()})
         opt.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(trainable, 1.0)
