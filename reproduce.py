@@ -3,20 +3,20 @@
     python reproduce.py                     # 2 hours of the sweep in priority order, the report
     python reproduce.py --budget-min 0      # the whole plan (about 20 hours here)
     python reproduce.py report              # RESULTS.md and figures from what has finished
+    python reproduce.py touch-ablation      # the touch runs again, their touch frozen or swapped
     python reproduce.py --small             # a task, two variants, a few steps (the test)
     python reproduce.py --steps 12000       # the same plan at another schedule, kept apart
 
 Each run trains one (task, variant, training seed) with the default tiny recipe, then
-evaluates it on 100 evaluation seeds and 50 validation seeds and measures its touch reliance.
-A run's record lands in results/runs/<task>-<variant>-s<seed>.json the moment it is done
-(commit them as they arrive); a rerun skips finished records and resumes half-trained checkpoints,
-so the sweep spans sessions. Training seed s collects its own demos and VAE, shared by every
-variant of that seed, so variants compare paired: same data, same evaluation seeds.
+evaluates it on 100 evaluation seeds and 50 validation seeds. A run's record lands in
+results/runs/<task>-<variant>-s<seed>.json the moment it is done (commit them as they arrive);
+a rerun skips finished records and resumes half-trained checkpoints, so the sweep spans sessions.
+Training seed s collects its own demos and VAE, shared by every variant of that seed, so variants
+compare paired: same data, same evaluation seeds.
 """
 import argparse
 import json
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -25,7 +25,14 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import torch
 
+import bench
 import cli
+import envs
+import eval as evaluation
+import plots
+import train
+from proxy import phi
+from tasks import TASKS, make
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS_DIR = "results"
@@ -33,7 +40,6 @@ SEEDS = (42, 43, 44)  # training seeds; 42 is train.py's default
 VARIANT_ORDER = ("rgb", "naive", "videoclean", "full", "force_only", "bias_only",
                  "no_videoclean")  # the paper's ladder, then its components
 EVAL_TRIALS, VAL_TRIALS = 100, 50
-RELIANCE_PAIRS = 12
 PAIRS = (("full", "rgb"), ("videoclean", "naive"), ("naive", "rgb"), ("full", "videoclean"),
          ("force_only", "bias_only"))  # the report's paired differences
 TIERS = (("rgb", "full"), ("naive", "videoclean"), ("force_only", "bias_only"),
@@ -43,11 +49,15 @@ TIERS = (("rgb", "full"), ("naive", "videoclean"), ("force_only", "bias_only"),
 LADDER = {"peg": VARIANT_ORDER[:6], "search": VARIANT_ORDER[:6],
           "lift": VARIANT_ORDER[:4], "sort": VARIANT_ORDER[:4], "pick": ("rgb", "full")}
 KIND_FIRST = ("peg", "search", "sort", "lift")  # insertion, search, property, force; then the rest
+TOUCH_TASKS = [t for t in LADDER if TASKS[t].needs_touch]  # the suite's
+OUTSIDE = [t for t in TASKS if t not in LADDER]  # join the ladder only above JOIN_SHARE
+JOIN_SEED, JOIN_SHARE = 42, 0.05  # a task outside LADDER joins it above this validation share
 # The commits whose loss fixture equals today's code: the report counts only their records.
 SAME_LOSSES = ("8e5a317", "3b87e3c", "588102c", "d446dc6")
-JOIN_SEED, JOIN_SHARE = 42, 0.05  # a task outside LADDER joins it above this validation share
+TOUCH_ABLATIONS = ("frozen", "swapped", "rest")  # eval.py --touch: what the model is shown
 
 
+# ----------------------------------------------------------------------------- the sweep
 def plan(tasks, variants, seeds):
     """Runs in priority order: a training seed at a time, within it a tier of variants, a variant
     at a time over the tasks (so two runs side by side rarely share a task's demos and VAE), and
@@ -59,8 +69,7 @@ def plan(tasks, variants, seeds):
 
 def code_commit() -> str:
     """The checked-out commit of this folder, '+dirty' with uncommitted changes to tracked
-    files outside results/ (a sibling run's report is no code), or 'unknown' outside git:
-    which code a record's run used."""
+    files outside results/ (a sibling run's report is no code), or 'unknown' outside git."""
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, check=True,
                               capture_output=True, text=True).stdout.strip()
@@ -81,7 +90,17 @@ def run_name(task, variant, seed, suffix=""):
     return f"rep-{task}-{variant}-s{seed}{suffix}"
 
 
-def run(cmd, log):
+def write_json(path, obj):
+    """Whole or not at all: a sweep stopped mid-write leaves no half record to skip."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path + ".tmp", "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(path + ".tmp", path)
+
+
+def run(script, args, log):
+    """One of this folder's scripts, one-threaded (runs go side by side), its output to log."""
+    cmd = [sys.executable, os.path.join(HERE, script), *args]
     with open(log, "a") as f:
         f.write(f"$ {' '.join(cmd)}\n")
         f.flush()
@@ -95,6 +114,14 @@ def eval_successes(path) -> list:
         return [t["success"] for t in json.load(f)["results"]]
 
 
+def evaluate(task, ckpt, split, trials, log) -> list:
+    """A checkpoint's per-trial successes on the evaluation or the validation seeds."""
+    path = os.path.join(os.path.dirname(ckpt), f"{split}.json")
+    run("eval.py", ["--task", task, "--ckpt", ckpt, "--trials", str(trials), "--no-video",
+                    "--out", path, *(["--validation"] if split == "validation" else [])], log)
+    return eval_successes(path)
+
+
 def recipe(ckpt_path) -> dict:
     """What a run trained with: train.py's arguments that set the recipe, and its dtype."""
     args = torch.load(ckpt_path, map_location="cpu", weights_only=False)["args"]
@@ -103,8 +130,16 @@ def recipe(ckpt_path) -> dict:
     return {k: args.get(k) for k in keys}
 
 
+def training_log(run_dir):
+    """The last row of train.py's log, and the minutes its steps took (across resumes too)."""
+    with open(os.path.join(run_dir, "log.jsonl")) as f:
+        rows = [json.loads(line) for line in f]
+    steps = np.diff([0] + [r["step"] for r in rows])
+    return rows[-1], float(np.dot(steps, [r["ms_per_step"] for r in rows])) / 60_000
+
+
 def one_run(task, variant, seed, opts):
-    """Train, evaluate and probe one run (each in a one-thread subprocess); write its record."""
+    """Train and evaluate one run, each in a subprocess; write its record."""
     out = record_path(task, variant, seed, opts.results)
     if os.path.exists(out):
         return out
@@ -112,42 +147,20 @@ def one_run(task, variant, seed, opts):
     run_dir = os.path.join("runs", name)
     os.makedirs(run_dir, exist_ok=True)
     log = os.path.join(run_dir, "reproduce.log")
-    py, commit, start = sys.executable, code_commit(), time.time()  # the code as it starts
-    run([py, os.path.join(HERE, "train.py"), "--tiny", "--tasks", task, "--variant", variant,
-         "--seed", str(seed), "--name", name, "--threads", "1", "--resume", *opts.train_args],
-        log)
+    commit, start = code_commit(), time.time()  # the code as it starts
+    run("train.py", ["--tiny", "--tasks", task, "--variant", variant, "--seed", str(seed),
+                     "--name", name, "--threads", "1", "--resume", *opts.train_args], log)
     ckpt = os.path.join(run_dir, "ckpt.pt")
-    evals = {}
-    for split, trials in (("eval", opts.trials), ("validation", opts.val_trials)):
-        path = os.path.join(run_dir, f"{split}.json")
-        run([py, os.path.join(HERE, "eval.py"), "--task", task, "--ckpt", ckpt, "--trials",
-             str(trials), "--no-video", "--out", path,
-             *(["--validation"] if split == "validation" else [])], log)
-        evals[split] = eval_successes(path)
-    rel_path = os.path.join(run_dir, "reliance.json")
-    run([py, os.path.abspath(__file__), "reliance", "--ckpt", ckpt, "--pairs", str(opts.pairs),
-         "--out", rel_path], log)
-    with open(rel_path) as f:
-        reliance = json.load(f)
-    with open(os.path.join(run_dir, "log.jsonl")) as f:
-        rows = [json.loads(line) for line in f]
-    steps = np.diff([0] + [r["step"] for r in rows])  # across resumes too
-    train_min = float(np.dot(steps, [r["ms_per_step"] for r in rows])) / 60_000
-    import envs
-
-    record = {"task": task, "variant": variant, "seed": seed, "envs_version": envs.VERSION,
-              "steps": rows[-1]["step"],
-              "final_loss": rows[-1]["loss"], "train_minutes": round(train_min, 1),
-              "eval_seeds": "eval.EVAL_SEED_BASE + i", "eval": evals["eval"],
-              "validation": evals["validation"], "reliance": reliance,
-              "execute": "the preset's (tiny: 2)", "weights": "raw", "ckpt": ckpt,
-              "commit": commit, "recipe": recipe(ckpt),
-              "wall_minutes": round((time.time() - start) / 60, 1)}
-    os.makedirs(os.path.dirname(out), exist_ok=True)
-    tmp = out + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(record, f, indent=1)
-    os.replace(tmp, out)
+    evals = {split: evaluate(task, ckpt, split, trials, log)
+             for split, trials in (("eval", opts.trials), ("validation", opts.val_trials))}
+    last, train_min = training_log(run_dir)
+    write_json(out, {"task": task, "variant": variant, "seed": seed,
+                     "envs_version": envs.VERSION, "steps": last["step"],
+                     "final_loss": last["loss"], "train_minutes": round(train_min, 1),
+                     "eval_seeds": "eval.EVAL_SEED_BASE + i", "eval": evals["eval"],
+                     "validation": evals["validation"], "execute": "the preset's (tiny: 2)",
+                     "weights": "raw", "ckpt": ckpt, "commit": commit, "recipe": recipe(ckpt),
+                     "wall_minutes": round((time.time() - start) / 60, 1)})
     return out
 
 
@@ -177,102 +190,175 @@ def sweep(opts):
     report(opts.results, opts.report_to)
 
 
+def diagnostics(tasks, opts):
+    """Table 3's agreement for every (task, seed) with rgb and at least one more run of the
+    paper's ladder (VARIANT_ORDER[:4]) finished, over all of them; then the misalignment once."""
+    for task in tasks:
+        for seed in opts.seeds:
+            ladder = [v for v in VARIANT_ORDER[:4]
+                      if os.path.exists(record_path(task, v, seed, opts.results))]
+            if "rgb" in ladder and len(ladder) > 1:
+                update_agreement(task, seed, ladder, opts)
+    out = os.path.join(opts.results, "misalignment.json")
+    if not os.path.exists(out) and not opts.steps:  # model-free: the preset's sweep has it
+        write_json(out, misalignment(tasks, opts.frame_pairs, episodes=opts.demo_episodes,
+                                     out_dir=opts.results))
+        print(f"wrote {out}", flush=True)
+
+
+def agreement_path(task, seed, root):
+    return os.path.join(root, f"agreement-{task}-s{seed}.json")
+
+
 def agreement_models(res) -> set:
     """The variants an agreement result scores ('full vs rgb' -> full; rgb is the reference)."""
     return {"rgb"} | {k.split(" vs ")[0] for k in res["scores"]}
 
 
-def diagnostics(tasks, opts):
-    """Table 3's agreement for every (task, seed) with rgb and at least one more run of the
-    paper's ladder (VARIANT_ORDER[:4]) finished, over all of them; rewritten when a later call
-    has finished more of the ladder. Then the misalignment once (skipped when its JSON exists)."""
-    for task in tasks:
-        for seed in opts.seeds:
-            out = os.path.join(opts.results, f"agreement-{task}-s{seed}.json")
-            ladder = [v for v in VARIANT_ORDER[:4]
-                      if os.path.exists(record_path(task, v, seed, opts.results))]
-            if "rgb" not in ladder or len(ladder) < 2:
-                continue
-            if os.path.exists(out):
-                with open(out) as f:
-                    if agreement_models(json.load(f)) >= set(ladder):
-                        continue
-            ckpts = [os.path.join("runs", run_name(task, v, seed, opts.suffix), "ckpt.pt")
-                     for v in ladder]
-            if not all(map(os.path.exists, ckpts)):  # records committed, checkpoints elsewhere
-                print(f"skipped {out}: needs {', '.join(ckpts)}", flush=True)
-                continue
-            res = agreement(task, seed, opts.windows, suffix=opts.suffix, variants=ladder)
-            with open(out, "w") as f:
-                json.dump(res, f, indent=1)
-            print(f"wrote {out}", flush=True)
-    out = os.path.join(opts.results, "misalignment.json")
-    if not os.path.exists(out) and not opts.steps:  # model-free: the preset's sweep has it
-        res = misalignment(tasks, opts.frame_pairs, episodes=opts.demo_episodes,
-                           out_dir=opts.results)
-        with open(out, "w") as f:
-            json.dump(res, f, indent=1)
-        print(f"wrote {out}", flush=True)
+def update_agreement(task, seed, ladder, opts):
+    """The agreement of these finished variants, unless one written already scores them all
+    (a later call that finished more of the ladder rewrites it)."""
+    out = agreement_path(task, seed, opts.results)
+    if os.path.exists(out):
+        with open(out) as f:
+            if agreement_models(json.load(f)) >= set(ladder):
+                return
+    ckpts = [os.path.join("runs", run_name(task, v, seed, opts.suffix), "ckpt.pt")
+             for v in ladder]
+    if not all(map(os.path.exists, ckpts)):  # records committed, checkpoints elsewhere
+        print(f"skipped {out}: needs {', '.join(ckpts)}", flush=True)
+        return
+    write_json(out, agreement(task, seed, opts.windows, suffix=opts.suffix, variants=ladder))
+    print(f"wrote {out}", flush=True)
 
 
-# ----------------------------------------------------------------------------- reliance
+# ----------------------------------------------------------------------------- agreement
 def held_out_episodes(task, n, size, offset):
     """Tactile-blind expert rollouts (actions independent of the hidden answer) on validation
     seeds VALIDATION_SEED_BASE + offset + i, which no evaluation uses: [[obs, ...], ...]."""
-    import bench
-    from eval import VALIDATION_SEED_BASE
-    from tasks import make
-
     env = make(task, rgb_size=size, tactile_size=size)
-    episodes = [[obs for obs, _ in bench.rollout(env, VALIDATION_SEED_BASE + offset + i, True)[2]]
-                for i in range(n)]
+    seeds = [evaluation.VALIDATION_SEED_BASE + offset + i for i in range(n)]
+    episodes = [[obs for obs, _ in bench.rollout(env, seed, True)[2]] for seed in seeds]
     env.close()
     return episodes
 
 
+def ssim(a, b, k=7, c1=0.01**2, c2=0.03**2):
+    """Mean SSIM of images in [0, 1], (..., H, W, 3), over k x k uniform windows per channel."""
+    lead = a.shape[:-3]
+    a, b = (torch.from_numpy(x).double().movedim(-1, -3).flatten(0, -4) for x in (a, b))
+    pool = lambda x: torch.nn.functional.avg_pool2d(x, k, 1)
+    ma, mb = pool(a), pool(b)
+    va, vb, cov = pool(a * a) - ma**2, pool(b * b) - mb**2, pool(a * b) - ma * mb
+    s = ((2 * ma * mb + c1) * (2 * cov + c2)) / ((ma**2 + mb**2 + c1) * (va + vb + c2))
+    return s.mean((-3, -2, -1)).reshape(lead).numpy()
+
+
+def frame_scores(pred, ref):
+    """Per window and horizon: MSE, MAE, PSNR (dB) and SSIM of uint8 frames (N, F, H, W, 3)."""
+    p, r = pred.astype(float) / 255, ref.astype(float) / 255
+    mse = ((p - r) ** 2).mean((-3, -2, -1))
+    return {"mse": mse, "mae": np.abs(p - r).mean((-3, -2, -1)),
+            "psnr": 10 * np.log10(1 / np.maximum(mse, 1e-10)), "ssim": ssim(p, r)}
+
+
+def predicted_frames(model, instruction, starts, seed, horizons):
+    """The model's decoded future frames after each window's observed past: (N, F, H, W, 3)."""
+    frames = []
+    for i, (episode, t) in enumerate(starts):
+        policy = evaluation.WAMPolicy(model, instruction, decode=True)
+        policy.reset(seed + i)  # the same noise for every variant: video noise comes first
+        policy.obs = episode[: t + 1]
+        evaluation.plan_together([policy])
+        frames.append(policy.predicted[0][:horizons])
+    return np.stack(frames)
+
+
+def changes_against_naive(scores, variants, windows):
+    """The relative MSE change of videoclean and full against naive, over all horizons and the
+    longest, with a bootstrap interval over windows; only for variants scored here."""
+    idx = np.random.default_rng(0).integers(windows, size=(10_000, windows))  # resampled
+    changes = {}
+    for v in [v for v in ("videoclean", "full") if v in variants and "naive" in variants]:
+        for ref in ("rgb", "truth"):
+            for h, name in ((slice(None), "all"), (slice(-1, None), "longest")):
+                base = scores["naive", ref]["mse"][:, h].mean(1)
+                mine = scores[v, ref]["mse"][:, h].mean(1)
+                rel = mine[idx].mean(1) / base[idx].mean(1) - 1
+                changes[f"{v} vs naive, MSE to {ref}, {name} horizons"] = {
+                    "change": float(mine.mean() / base.mean() - 1),
+                    "lo": float(np.percentile(rel, 2.5)), "hi": float(np.percentile(rel, 97.5))}
+    return changes
+
+
 @torch.no_grad()
-def reliance(ckpt_path, pairs, seed=0):
-    """How much a model's action chunk moves when touch, the camera, or the sampling noise is
-    swapped, at the same step of two held-out episodes (tactile-blind expert rollouts on
-    validation seeds). Mean L2 over the chunk's used action dimensions; touch is 0 for rgb."""
-    import envs
-    from eval import WAMPolicy
-    from tasks import TASKS
-    from train import load_checkpoint, model_from_checkpoint
-
+def agreement(task, seed, windows=60, runs_dir="runs", suffix="",
+              variants=("rgb", "naive", "videoclean", "full")):
+    """Table 3: each variant's predicted future video against the rgb model's and against the
+    ground truth, on the same held-out windows with the same noise: per variant and reference
+    {metric: (F,) mean by horizon}, and the changes against naive where it was scored."""
     torch.set_num_threads(1)
-    ckpt = load_checkpoint(ckpt_path)
-    model = model_from_checkpoint(ckpt, "raw")
-    task = ckpt["tasks"][0]
-    episodes = held_out_episodes(task, 2 * pairs, model.cfg.image_size, 10_000)
-    dims = [d for d in TASKS[task].action_dims if d < envs.ACTION_DIM]
-    policy = WAMPolicy(model, TASKS[task].instruction)
-
-    def chunk(frames, noise_seed):
-        policy.reset(noise_seed)
-        policy.obs = frames
-        block, ctx = policy.context()
-        noise = model.draw_noise(1, policy.generator, sampling=True)
-        out = model.sample(ctx, block, noise=noise)
-        return out["action"][0, :, dims].numpy()
-
-    moves = {"touch": [], "camera": [], "noise": []}
-    for p in range(pairs):
-        a, b = episodes[2 * p], episodes[2 * p + 1]
-        n = min(len(a), len(b))
-        for t in (n // 4, n // 2, 3 * n // 4):  # before, during and after most contacts
-            mine = a[: t + 1]
-            base = chunk(mine, seed + p)
-            swap = lambda key: [{**o, key: b[j][key]} for j, o in enumerate(mine)]
-            moves["touch"].append(np.linalg.norm(chunk(swap("tactile"), seed + p) - base))
-            moves["camera"].append(np.linalg.norm(chunk(swap("rgb"), seed + p) - base))
-            moves["noise"].append(np.linalg.norm(chunk(mine, seed + p + 1_000) - base))
-    return {k: float(np.mean(v)) for k, v in moves.items()} | {"samples": len(moves["touch"])}
+    models = {v: train.model_from_checkpoint(train.load_checkpoint(
+        os.path.join(runs_dir, run_name(task, v, seed, suffix), "ckpt.pt")), "raw")
+        for v in variants}
+    cfg = models["rgb"].cfg
+    f = cfg.frames_per_block
+    episodes = held_out_episodes(task, max(1, windows // 3), cfg.image_size, 20_000)
+    starts = [(e, t) for e in episodes for t in (0, len(e) // 3, 2 * len(e) // 3)
+              if t + f < len(e)][:windows]
+    truth = np.stack([[e[t + 1 + j]["rgb"] for j in range(f)] for e, t in starts])
+    pred = {v: predicted_frames(model, TASKS[task].instruction, starts, seed, f)
+            for v, model in models.items()}
+    scores = {(v, ref): frame_scores(pred[v], pred["rgb"] if ref == "rgb" else truth)
+              for v in variants for ref in ("rgb", "truth") if (v, ref) != ("rgb", "rgb")}
+    result = {"task": task, "seed": seed, "windows": len(starts), "horizons": f,
+              "scores": {f"{v} vs {ref}": {k: x.mean(0).tolist() for k, x in sc.items()}
+                         for (v, ref), sc in scores.items()}}
+    return result | changes_against_naive(scores, variants, len(starts))
 
 
-TOUCH_ABLATIONS = ("frozen", "swapped", "rest")  # eval.py --touch: what the model is shown
+# ----------------------------------------------------------------------------- misalignment
+def correlations(x, y):
+    """(Pearson, Spearman) of two 1-D arrays."""
+    rank = lambda v: np.argsort(np.argsort(v)).astype(float)
+    return float(np.corrcoef(x, y)[0, 1]), float(np.corrcoef(rank(x), rank(y))[0, 1])
 
 
+def frame_pair_changes(e, t):
+    """From frame t to t + 1 of demo e: the RGB pixel change, ||Phi||, and the simulator's
+    contact change (summed normal force, slip and shear change of both pads)."""
+    pixel = np.abs(e["rgb"][t + 1].astype(float) - e["rgb"][t]).mean() / 255
+    norm = phi(evaluation.unit(e["tactile"][t]), evaluation.unit(e["tactile"][t + 1])).norm()
+    change = {k: e[k][t + 1] - e[k][t] for k in ("normal_force", "slip", "shear")}
+    contact = {"normal force": np.abs(change["normal_force"]).sum(),
+               "slip": np.abs(change["slip"]).sum(),
+               "shear": np.linalg.norm(change["shear"], axis=-1).sum()}
+    return pixel, norm.item(), contact
+
+
+def misalignment(tasks, pairs=5000, seed=42, episodes=200, out_dir=RESULTS_DIR):
+    """Sec. 5's pixel-contact misalignment: over `pairs` consecutive frame pairs of demos
+    (drawn evenly over the tasks), how RGB pixel change and ||Phi|| track contact change."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for k, task in enumerate(tasks):
+        eps = train.demos(task, episodes, seed, (32, 64))
+        cand = [(e, t) for e in eps for t in range(len(e["rgb"]) - 1)]
+        share = pairs // len(tasks) + (k < pairs % len(tasks))  # all `pairs`, evenly
+        rows += [(task, *frame_pair_changes(*cand[i])) for i in rng.permutation(len(cand))[:share]]
+    pixel, phis = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
+    result = {"pairs": len(rows), "tasks": list(tasks)}
+    for key in rows[0][3]:
+        c = np.array([r[3][key] for r in rows])
+        result[key] = {"pixel": correlations(pixel, c), "phi": correlations(phis, c)}
+    force = np.array([r[3]["normal force"] for r in rows])
+    os.makedirs(out_dir, exist_ok=True)
+    result["figure"] = os.path.join(out_dir, "misalignment.png")
+    plots.misalignment_scatter(pixel, phis, force, [r[0] for r in rows], result["figure"])
+    return result
+
+
+# ----------------------------------------------------------------------------- touch ablations
 def ablation_path(task, variant, seed, touch, root=RESULTS_DIR):
     return os.path.join(root, "touch-ablation", f"{task}-{variant}-s{seed}-{touch}.json")
 
@@ -283,38 +369,33 @@ def ablation_list(text) -> list:
     return [a for a in TOUCH_ABLATIONS if a in asked]
 
 
-def touch_ablation(opts):
-    """Does a touch run use touch in closed loop, and which touch? Each recorded touch run whose
-    checkpoint is on disk is evaluated again on its evaluation seeds (`eval.py --touch`), shown
-    as touch the episode's first frame at every step (frozen: the grasp, no later contact),
-    another episode's first frame (swapped: a familiar grasp, not this one) or the resting gel
-    (rest); one JSON per run and ablation, skipped when written. Where every episode starts out
-    of contact, the first frame is the resting gel, so only rest runs; elsewhere
-    `opts.ablations` picks. A checkpoint retrained since its record (its eval.json differs) is
-    another draw: its evaluation is copied beside the new ablations (`<run>-observed.json`),
-    which name it, so the report pairs them with it from the tracked results alone.
-    Returns {(task, variant): {"observed" or ablation: {training seed: (trials,) bool}}}."""
-    import envs
-    import eval as evaluation
-    from tasks import make
+def to_ablate(record, opts) -> bool:
+    """A touch run that the options name, its checkpoint on disk."""
+    return (record["variant"] != "rgb" and record["variant"] in opts.variants
+            and record["seed"] in opts.seeds
+            and (not opts.tasks or record["task"] in opts.tasks)
+            and os.path.exists(record["ckpt"]))
 
+
+def starts_at_rest(task, trials) -> bool:
+    """Whether every evaluation episode's first touch is the resting gel."""
+    env = make(task)
+    first = [env.reset(seed=evaluation.EVAL_SEED_BASE + i)[0]["tactile"] for i in range(trials)]
+    env.close()
+    return all(np.array_equal(f, envs.resting_tactile(*f.shape[:2])) for f in first)
+
+
+def touch_ablation(opts):
+    """Does a touch run use touch in closed loop, and which touch? Each touch run is evaluated
+    again on its evaluation seeds (`eval.py --touch`), shown as touch the episode's first frame
+    at every step (frozen: the grasp, no later contact), another episode's first frame
+    (swapped: a familiar grasp, not this one) or the resting gel (rest); one JSON per run and
+    ablation, skipped when written. Where every episode starts out of contact the first frame
+    is the resting gel, so only rest runs; elsewhere `opts.ablations` picks."""
     chosen, at_rest = set(), {}
-    for r in load_records(opts.results):
-        if (r["variant"] == "rgb" or r["variant"] not in opts.variants
-                or r["seed"] not in opts.seeds or (opts.tasks and r["task"] not in opts.tasks)
-                or not os.path.exists(r["ckpt"])):
-            continue
+    for r in [r for r in load_records(opts.results) if to_ablate(r, opts)]:
         if r["task"] not in at_rest:
-            env = make(r["task"])
-            first = [env.reset(seed=evaluation.EVAL_SEED_BASE + i)[0]["tactile"]
-                     for i in range(opts.trials)]
-            at_rest[r["task"]] = all(np.array_equal(f, envs.resting_tactile(*f.shape[:2]))
-                                     for f in first)
-        own = os.path.join(os.path.dirname(r["ckpt"]), "eval.json")
-        retrained = (os.path.exists(own)
-                     and eval_successes(own)[:opts.trials] != r["eval"][:opts.trials])
-        observed = ablation_path(r["task"], r["variant"], r["seed"], "observed", opts.results)
-        tag = {"observed": os.path.relpath(observed, opts.results)}
+            at_rest[r["task"]] = starts_at_rest(r["task"], opts.trials)
         for touch in ("rest",) if at_rest[r["task"]] else opts.ablations:
             path = ablation_path(r["task"], r["variant"], r["seed"], touch, opts.results)
             if not os.path.exists(path):
@@ -322,46 +403,26 @@ def touch_ablation(opts):
                 evaluation.main(["--task", r["task"], "--ckpt", r["ckpt"], "--trials",
                                  str(opts.trials), "--touch", touch, "--no-video",
                                  "--workers", str(opts.workers), "--out", path])
-                if retrained:
-                    shutil.copyfile(own, observed)
-                    with open(path) as f:
-                        res = json.load(f) | tag
-                    with open(path, "w") as f:
-                        json.dump(res, f, indent=1)
         chosen.add((r["task"], r["variant"], r["seed"]))
     return load_touch_ablations(opts.results, opts.trials,
                                 lambda r: (r["task"], r["variant"], r["seed"]) in chosen)
 
 
 def load_touch_ablations(root=RESULTS_DIR, trials=EVAL_TRIALS, keep=lambda record: True):
-    """The touch ablations measured under `root` for the records `keep` accepts, beside the
-    evaluation of the model they ran on: the record's, or the file under `root` that they name
-    (a retrained checkpoint's, `touch_ablation`), which must be there: {(task, variant):
-    {"observed" or ablation: {seed: (trials,) bool}}}; an ablation not measured (frozen and
-    swapped where episodes start at rest) is absent. Reads nothing outside `root`."""
+    """The touch ablations under `root` of the records `keep` accepts, beside the record's own
+    evaluation: {(task, variant): {"observed" or ablation: {seed: (trials,) bool}}}; one not
+    measured (frozen and swapped where episodes start at rest) is absent."""
     out = {}
     for r in filter(keep, load_records(root)):
-        found = {t: ablation_path(r["task"], r["variant"], r["seed"], t, root)
+        paths = {t: ablation_path(r["task"], r["variant"], r["seed"], t, root)
                  for t in TOUCH_ABLATIONS}
-        found = {t: path for t, path in found.items() if os.path.exists(path)}
+        found = {t: path for t, path in paths.items() if os.path.exists(path)}
         if not found:
             continue
-        runs, named = out.setdefault((r["task"], r["variant"]), {}), set()
+        runs = out.setdefault((r["task"], r["variant"]), {})
         for touch, path in found.items():
-            with open(path) as f:
-                named.add(json.load(f).get("observed"))
             runs.setdefault(touch, {})[r["seed"]] = np.array(eval_successes(path)[:trials])
-        if len(named) > 1:
-            raise ValueError(f"{', '.join(found.values())} ran on different models: {named}")
-        (name,) = named
-        if name is None:
-            ok = r["eval"][:trials]
-        elif os.path.exists(os.path.join(root, name)):
-            ok = eval_successes(os.path.join(root, name))[:trials]
-        else:
-            raise FileNotFoundError(f"{os.path.join(root, name)}: the evaluation of the model "
-                                    f"that {', '.join(found.values())} ran on is missing")
-        runs.setdefault("observed", {})[r["seed"]] = np.array(ok)
+        runs.setdefault("observed", {})[r["seed"]] = np.array(r["eval"][:trials])
     return out
 
 
@@ -390,125 +451,6 @@ def touch_ablation_lines(res) -> list:
     return lines
 
 
-# ----------------------------------------------------------------------------- agreement
-def ssim(a, b, k=7, c1=0.01**2, c2=0.03**2):
-    """Mean SSIM of images in [0, 1], (..., H, W, 3), over k x k uniform windows per channel."""
-    lead = a.shape[:-3]
-    a, b = (torch.from_numpy(x).double().movedim(-1, -3).flatten(0, -4) for x in (a, b))
-    pool = lambda x: torch.nn.functional.avg_pool2d(x, k, 1)
-    ma, mb = pool(a), pool(b)
-    va, vb, cov = pool(a * a) - ma**2, pool(b * b) - mb**2, pool(a * b) - ma * mb
-    s = ((2 * ma * mb + c1) * (2 * cov + c2)) / ((ma**2 + mb**2 + c1) * (va + vb + c2))
-    return s.mean((-3, -2, -1)).reshape(lead).numpy()
-
-
-def frame_scores(pred, ref):
-    """Per window and horizon: MSE, MAE, PSNR (dB) and SSIM of uint8 frames (N, F, H, W, 3)."""
-    p, r = pred.astype(float) / 255, ref.astype(float) / 255
-    mse = ((p - r) ** 2).mean((-3, -2, -1))
-    return {"mse": mse, "mae": np.abs(p - r).mean((-3, -2, -1)),
-            "psnr": 10 * np.log10(1 / np.maximum(mse, 1e-10)), "ssim": ssim(p, r)}
-
-
-@torch.no_grad()
-def agreement(task, seed, windows=60, runs_dir="runs", suffix="",
-              variants=("rgb", "naive", "videoclean", "full")):
-    """Table 3: each variant's predicted future video against the rgb model's and against the
-    ground truth, on the same held-out windows with the same noise. Returns per variant and
-    reference {metric: (F,) mean by horizon} and, with naive among them, the relative MSE
-    change of videoclean and full against naive with its bootstrap interval over windows."""
-    from eval import WAMPolicy, plan_together
-    from tasks import TASKS
-    from train import load_checkpoint, model_from_checkpoint
-
-    torch.set_num_threads(1)
-    instruction = TASKS[task].instruction
-    models = {v: model_from_checkpoint(load_checkpoint(
-        os.path.join(runs_dir, run_name(task, v, seed, suffix), "ckpt.pt")), "raw")
-        for v in variants}
-    cfg = models["rgb"].cfg
-    f = cfg.frames_per_block
-    episodes = held_out_episodes(task, max(1, windows // 3), cfg.image_size, 20_000)
-    starts = [(e, t) for e in episodes for t in (0, len(e) // 3, 2 * len(e) // 3)
-              if t + f < len(e)][:windows]
-    truth = np.stack([[e[t + 1 + j]["rgb"] for j in range(f)] for e, t in starts])
-    pred = {}
-    for v, model in models.items():
-        frames = []
-        for i, (e, t) in enumerate(starts):
-            policy = WAMPolicy(model, instruction, decode=True)
-            policy.reset(seed + i)  # the same noise for every variant: video noise comes first
-            policy.obs = e[: t + 1]
-            plan_together([policy])
-            frames.append(policy.predicted[0][:f])
-        pred[v] = np.stack(frames)
-    scores = {(v, ref): frame_scores(pred[v], pred["rgb"] if ref == "rgb" else truth)
-              for v in variants for ref in ("rgb", "truth") if (v, ref) != ("rgb", "rgb")}
-    result = {"task": task, "seed": seed, "windows": len(starts), "horizons": f,
-              "scores": {f"{v} vs {ref}": {k: x.mean(0).tolist() for k, x in sc.items()}
-                         for (v, ref), sc in scores.items()}}
-    rng = np.random.default_rng(0)
-    idx = rng.integers(len(starts), size=(10_000, len(starts)))  # windows, resampled
-    against_naive = [v for v in ("videoclean", "full") if v in variants and "naive" in variants]
-    for v in against_naive:  # a partial ladder (--variants) compares what it has
-        for ref in ("rgb", "truth"):
-            for h, name in ((slice(None), "all"), (slice(-1, None), "longest")):
-                base = scores["naive", ref]["mse"][:, h].mean(1)
-                mine = scores[v, ref]["mse"][:, h].mean(1)
-                rel = mine[idx].mean(1) / base[idx].mean(1) - 1
-                result[f"{v} vs naive, MSE to {ref}, {name} horizons"] = {
-                    "change": float(mine.mean() / base.mean() - 1),
-                    "lo": float(np.percentile(rel, 2.5)), "hi": float(np.percentile(rel, 97.5))}
-    return result
-
-
-# ----------------------------------------------------------------------------- misalignment
-def _rank(x):
-    return np.argsort(np.argsort(x)).astype(float)
-
-
-def correlations(x, y):
-    """(Pearson, Spearman) of two 1-D arrays."""
-    return float(np.corrcoef(x, y)[0, 1]), float(np.corrcoef(_rank(x), _rank(y))[0, 1])
-
-
-def misalignment(tasks, pairs=5000, seed=42, episodes=200, out_dir=RESULTS_DIR):
-    """Sec. 5's pixel-contact misalignment: over `pairs` consecutive frame pairs of demos
-    (drawn evenly over the tasks), how RGB pixel change and ||Phi|| track the simulator's
-    contact change (summed normal force, slip and shear change of both pads)."""
-    import plots
-    import train
-    from eval import unit
-    from proxy import phi
-
-    rng = np.random.default_rng(seed)
-    rows = []
-    for k, task in enumerate(tasks):
-        eps = train.demos(task, episodes, seed, (32, 64))
-        cand = [(e, t) for e in eps for t in range(len(e["rgb"]) - 1)]
-        share = pairs // len(tasks) + (k < pairs % len(tasks))  # all `pairs`, evenly
-        for i in rng.permutation(len(cand))[:share]:
-            e, t = cand[i]
-            pixel = np.abs(e["rgb"][t + 1].astype(float) - e["rgb"][t]).mean() / 255
-            f = phi(unit(e["tactile"][t]), unit(e["tactile"][t + 1])).norm().item()
-            change = {k: e[k][t + 1] - e[k][t] for k in ("normal_force", "slip", "shear")}
-            contact = {"normal force": np.abs(change["normal_force"]).sum(),
-                       "slip": np.abs(change["slip"]).sum(),
-                       "shear": np.linalg.norm(change["shear"], axis=-1).sum()}
-            rows.append((task, pixel, f, contact))
-    pixel = np.array([r[1] for r in rows])
-    phis = np.array([r[2] for r in rows])
-    result = {"pairs": len(rows), "tasks": list(tasks)}
-    for key in rows[0][3]:
-        c = np.array([r[3][key] for r in rows])
-        result[key] = {"pixel": correlations(pixel, c), "phi": correlations(phis, c)}
-    force = np.array([r[3]["normal force"] for r in rows])
-    os.makedirs(out_dir, exist_ok=True)
-    result["figure"] = os.path.join(out_dir, "misalignment.png")
-    plots.misalignment_scatter(pixel, phis, force, [r[0] for r in rows], result["figure"])
-    return result
-
-
 # ----------------------------------------------------------------------------- report
 def paired_bootstrap(a, b, reps=10_000, seed=0, chunk=500):
     """Success-rate difference a - b with a 95 % interval, bootstrapped hierarchically: each
@@ -530,48 +472,15 @@ def paired_bootstrap(a, b, reps=10_000, seed=0, chunk=500):
             "trials": int(d.shape[1])}
 
 
-def agreement_lines(a):
-    """Markdown for one agreement record (Table 3)."""
-    lines = ["", f"VideoClean agreement on `{a['task']}`, training seed {a['seed']}: predicted "
-             f"future frames against the `rgb` model's and against the ground truth, "
-             f"{a['windows']} held-out windows, the same noise for every model; horizons 1-"
-             f"{a['horizons']} (control steps ahead).", "",
-             "| model | against | MSE by horizon (x 1e-3) | PSNR (dB) | SSIM |",
-             "|---|---|---|---|---|"]
-    for key, sc in a["scores"].items():
-        v, ref = key.split(" vs ")
-        mse = " / ".join(f"{1e3 * x:.2f}" for x in sc["mse"])
-        lines.append(f"| {v} | {ref} | {mse} | {np.mean(sc['psnr']):.1f} | "
-                     f"{np.mean(sc['ssim']):.3f} |")
-    changes = {k: c for k, c in a.items() if isinstance(c, dict) and "change" in c}
-    if changes:
-        lines += ["", "| relative MSE change | change | 95 % interval (bootstrap over windows) |",
-                  "|---|---|---|"]
-    for key, c in changes.items():
-        lines.append(f"| {key} | {100 * c['change']:+.1f} % | {100 * c['lo']:+.1f} to "
-                     f"{100 * c['hi']:+.1f} % |")
-    return lines
-
-
-def misalignment_lines(m):
-    lines = ["", f"Pixel-contact misalignment: {m['pairs']} consecutive frame pairs of demos "
-             f"({', '.join(m['tasks'])}); correlation with the simulator's contact change "
-             f"(Pearson / Spearman). Figure: `{m['figure']}`.", "",
-             "| contact change | RGB pixel change | norm of Phi |", "|---|---|---|"]
-    for key, c in m.items():
-        if isinstance(c, dict):
-            lines.append(f"| {key} | {c['pixel'][0]:.2f} / {c['pixel'][1]:.2f} | "
-                         f"{c['phi'][0]:.2f} / {c['phi'][1]:.2f} |")
-    return lines
-
-
 def load_records(root=RESULTS_DIR):
-    records, folder = [], os.path.join(root, "runs")
-    for name in sorted(os.listdir(folder)) if os.path.isdir(folder) else []:
-        if name.endswith(".json"):
-            with open(os.path.join(folder, name)) as f:
-                records.append(json.load(f))
-    return records
+    folder = os.path.join(root, "runs")
+    names = sorted(os.listdir(folder)) if os.path.isdir(folder) else []
+    return [read_json(os.path.join(folder, name)) for name in names if name.endswith(".json")]
+
+
+def read_json(path):
+    with open(path) as f:
+        return json.load(f)
 
 
 def left_out(record):
@@ -601,85 +510,76 @@ def seed_counts(runs, split, seeds):
     return f"{each} of {sizes} ({total[0]} / {total[1]})"
 
 
-def suite_runs(by, tasks, variant):
-    """{seed: {split: the trials of `tasks` end to end}} at the training seeds where every task
-    has a run of `variant`: the suite's pseudo-records."""
-    have = set.intersection(*(set(by.get((t, variant), {})) for t in tasks))
-    return {s: {split: sum((by[t, variant][s][split] for t in tasks), [])
+def suite_runs(by, variant):
+    """{seed: {split: the trials of TOUCH_TASKS end to end}} at the training seeds where each of
+    them has a run of `variant`: the suite's pseudo-records."""
+    have = set.intersection(*(set(by.get((t, variant), {})) for t in TOUCH_TASKS))
+    return {s: {split: sum((by[t, variant][s][split] for t in TOUCH_TASKS), [])
                 for split in ("eval", "validation")} for s in sorted(have)}
 
 
-def report(root=RESULTS_DIR, out="RESULTS.md"):
-    """RESULTS.md (and success.png) from the records under root/runs alone; returns the
-    markdown, the same bytes from any clone."""
-    import plots
-    from tasks import TASKS
+def label(task) -> str:
+    return task if TASKS[task].needs_touch else f"{task} (control)"
 
-    records = load_records(root)
-    if not records:
-        print(f"no finished runs under {root}/")
-        return ""
-    kept = [r for r in records if left_out(r) is None]
+
+def preamble(root, records, kept, seeds) -> list:
+    """What the report counts, what it leaves out and why, and how to read a cell."""
     gone = [f"{r['task']}-{r['variant']}-s{r['seed']} ({left_out(r)})" for r in records
             if left_out(r)]
-    by = {}
-    for r in kept:
-        by.setdefault((r["task"], r["variant"]), {})[r["seed"]] = r
-    seeds = sorted(set(SEEDS) | {r["seed"] for r in kept})
-    touch_tasks = [t for t in LADDER if TASKS[t].needs_touch]
-    outside = [t for t in TASKS if t not in LADDER]
-    shown = {t: t if TASKS[t].needs_touch else f"{t} (control)" for t in TASKS}
+    return ["# Results: the paper's ablations at tiny scale", "",
+            f"Written by `python reproduce.py report` from the run records under `{root}/runs/` "
+            f"made by code whose losses equal today's (SAME_LOSSES: {', '.join(SAME_LOSSES)}): "
+            f"{len(kept)} of {len(records)} records.", "",
+            f"Left out ({len(gone)}): {', '.join(gone) or 'none'}.", "",
+            f"Each cell: successes at training seeds {' / '.join(map(str, seeds))} ('-': not "
+            f"trained yet) of the trials a seed, then (successes / trials) over the seeds "
+            f"trained. The suite row sums the tasks that need touch ({', '.join(TOUCH_TASKS)}) "
+            f"at the training seeds where each of them has a run of the variant; the control "
+            f"task, which the camera alone can solve, is left out of it.", ""]
+
+
+def success_table(by, suite, seeds, split) -> list:
+    """A row per ladder task, then the suite's; a column per variant of the ladder or a record
+    (a cell neither has stays empty)."""
     variants = [v for v in VARIANT_ORDER if any(v in LADDER[t] or (t, v) in by for t in LADDER)]
-    suite = {v: suite_runs(by, touch_tasks, v) for v in variants
-             if all(v in LADDER[t] for t in touch_tasks)}
+    lines = ["| task | " + " | ".join(variants) + " |", "|---|" + "---|" * len(variants)]
+    for t in LADDER:
+        cells = [seed_counts(by.get((t, v), {}), split, seeds)
+                 if v in LADDER[t] or (t, v) in by else "" for v in variants]
+        lines.append(f"| {label(t)} | " + " | ".join(cells) + " |")
+    cells = [seed_counts(suite[v], split, seeds) if v in suite else "" for v in variants]
+    return lines + ["| **suite** | " + " | ".join(cells) + " |"]
 
-    def table(split):
-        lines = ["| task | " + " | ".join(variants) + " |", "|---|" + "---|" * len(variants)]
-        for t in LADDER:
-            cells = [seed_counts(by.get((t, v), {}), split, seeds)
-                     if v in LADDER[t] or (t, v) in by else "" for v in variants]
-            lines.append(f"| {shown[t]} | " + " | ".join(cells) + " |")
-        cells = [seed_counts(suite[v], split, seeds) if v in suite else "" for v in variants]
-        return lines + ["| **suite** | " + " | ".join(cells) + " |"]
 
-    per_seed = " / ".join(map(str, seeds))
-    lines = ["# Results: the paper's ablations at tiny scale", "",
-             f"Written by `python reproduce.py report` from the run records under `{root}/runs/` "
-             f"made by code whose losses equal today's (SAME_LOSSES: {', '.join(SAME_LOSSES)}): "
-             f"{len(kept)} of {len(records)} records.", "",
-             f"Left out ({len(gone)}): {', '.join(gone) or 'none'}.", "",
-             f"Each cell: successes at training seeds {per_seed} ('-': not trained yet) of the "
-             f"trials a seed, then (successes / trials) over the seeds trained. The suite row "
-             f"sums the tasks that need touch ({', '.join(touch_tasks)}) at the training seeds "
-             f"where each of them has a run of the variant; the control task, which the camera "
-             f"alone can solve, is left out of it.", "",
-             "## Evaluation seeds", ""] + table("eval")
-    lines += ["", "## Validation seeds", "",
-              "The recipe was chosen on these seeds, so they are no test of it.", ""]
-    lines += table("validation")
-    lines += ["", "## Paired differences", "",
-              "Success rate of the first variant minus the second's on the evaluation seeds, in "
-              "points, over the training seeds both have; 95 % interval of a hierarchical "
-              "bootstrap (10,000 resamples of the training seeds, then of the trials within "
-              "each, the two variants' trials paired by evaluation seed).", "",
-              "| difference | task | training seeds | trials a seed | mean (points) "
-              "| 95 % interval |", "|---|---|---|---|---|---|"]
+def paired_lines(by, suite) -> list:
+    """The paired differences (PAIRS) on each ladder task and the suite, where both have runs."""
+    lines = ["", "## Paired differences", "",
+             "Success rate of the first variant minus the second's on the evaluation seeds, in "
+             "points, over the training seeds both have; 95 % interval of a hierarchical "
+             "bootstrap (10,000 resamples of the training seeds, then of the trials within "
+             "each, the two variants' trials paired by evaluation seed).", "",
+             "| difference | task | training seeds | trials a seed | mean (points) "
+             "| 95 % interval |", "|---|---|---|---|---|---|"]
     for a, b in PAIRS:
-        cells = [(shown[t], by.get((t, a), {}), by.get((t, b), {})) for t in LADDER]
-        for label, x, y in cells + [("suite", suite.get(a, {}), suite.get(b, {}))]:
+        cells = [(label(t), by.get((t, a), {}), by.get((t, b), {})) for t in LADDER]
+        for name, x, y in cells + [("suite", suite.get(a, {}), suite.get(b, {}))]:
             d = paired_bootstrap({s: r["eval"] for s, r in x.items()},
                                  {s: r["eval"] for s, r in y.items()})
             if d:
-                lines.append(f"| {a} - {b} | {label} | {', '.join(map(str, d['seeds']))} | "
+                lines.append(f"| {a} - {b} | {name} | {', '.join(map(str, d['seeds']))} | "
                              f"{d['trials']} | {100 * d['diff']:+.1f} | {100 * d['lo']:+.1f} "
                              f"to {100 * d['hi']:+.1f} |")
-    lines += ["", f"## Outside the ladder: {', '.join(outside)}", "",
-              f"{' and '.join(outside)} join the ladder only where a model scores above "
-              f"{100 * JOIN_SHARE:.0f} % on validation at seed {JOIN_SEED}. Their successes "
-              f"there:", "",
-              "| task | variant | validation | evaluation | above the bar |",
-              "|---|---|---|---|---|"]
-    for t in outside:
+    return lines
+
+
+def screen_lines(by) -> list:
+    """The tasks outside the ladder: whether the headline pair clears the bar at JOIN_SEED."""
+    lines = ["", f"## Outside the ladder: {', '.join(OUTSIDE)}", "",
+             f"{' and '.join(OUTSIDE)} join the ladder only where a model scores above "
+             f"{100 * JOIN_SHARE:.0f} % on validation at seed {JOIN_SEED}. Their successes "
+             f"there:", "", "| task | variant | validation | evaluation | above the bar |",
+             "|---|---|---|---|---|"]
+    for t in OUTSIDE:
         for v in TIERS[0]:
             r = by.get((t, v), {}).get(JOIN_SEED)
             if r is None:
@@ -688,45 +588,98 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
             ok, n = sum(r["validation"]), len(r["validation"])
             lines.append(f"| {t} | {v} | {ok} of {n} | {sum(r['eval'])} of {len(r['eval'])} | "
                          f"{'yes' if ok > JOIN_SHARE * n else 'no'} |")
-    lines += ["", "## Touch reliance", "",
-              "Mean L2 change of the action chunk when the tactile stream, the camera stream or "
-              "the sampling noise is swapped (same step, two held-out episodes); averaged over "
-              "training seeds.", "",
-              "| task | variant | touch | camera | noise | touch / camera | touch / noise |",
-              "|---|---|---|---|---|---|---|"]
-    for t in [*LADDER, *outside]:
-        for v in VARIANT_ORDER:
-            rel = [r["reliance"] for r in by.get((t, v), {}).values()]
-            if rel:
-                m = {k: np.mean([x[k] for x in rel]) for k in ("touch", "camera", "noise")}
-                lines.append(f"| {shown[t]} | {v} | {m['touch']:.3f} | {m['camera']:.3f} | "
-                             f"{m['noise']:.3f} | {m['touch'] / max(m['camera'], 1e-9):.2f} | "
-                             f"{m['touch'] / max(m['noise'], 1e-9):.2f} |")
-    for name in sorted(os.listdir(root)):
-        if name.startswith("agreement-"):
-            with open(os.path.join(root, name)) as f:
-                lines += agreement_lines(json.load(f))
+    return lines
+
+
+def agreement_lines(a) -> list:
+    """Markdown for one agreement result (Table 3)."""
+    lines = ["", f"VideoClean agreement on `{a['task']}`, training seed {a['seed']}: predicted "
+             f"future frames against the `rgb` model's and against the ground truth, "
+             f"{a['windows']} held-out windows, the same noise for every model; horizons 1-"
+             f"{a['horizons']} (control steps ahead).", "",
+             "| model | against | MSE by horizon (x 1e-3) | PSNR (dB) | SSIM |",
+             "|---|---|---|---|---|"]
+    for key, sc in a["scores"].items():
+        v, ref = key.split(" vs ")
+        mse = " / ".join(f"{1e3 * x:.2f}" for x in sc["mse"])
+        lines.append(f"| {v} | {ref} | {mse} | {np.mean(sc['psnr']):.1f} | "
+                     f"{np.mean(sc['ssim']):.3f} |")
+    changes = {k: c for k, c in a.items() if isinstance(c, dict) and "change" in c}
+    if changes:
+        lines += ["", "| relative MSE change | change | 95 % interval (bootstrap over windows) |",
+                  "|---|---|---|"]
+    for key, c in changes.items():
+        lines.append(f"| {key} | {100 * c['change']:+.1f} % | {100 * c['lo']:+.1f} to "
+                     f"{100 * c['hi']:+.1f} % |")
+    return lines
+
+
+def ablation_lines(root) -> list:
+    """The touch ablations of the records the report counts, where any were measured."""
     ablations = load_touch_ablations(root, keep=lambda r: left_out(r) is None)
-    if ablations:
-        lines += ["", "Closed-loop touch ablations (`reproduce.py touch-ablation`): each touch "
-                  "run evaluated again on its evaluation seeds, shown as touch the episode's "
-                  "first frame (frozen), another episode's first frame (swapped) or the resting "
-                  "gel (rest) at every step; successes, and the paired difference from the "
-                  "observed touch with its 95 % interval.", ""] + touch_ablation_lines(ablations)
-    if os.path.exists(os.path.join(root, "misalignment.json")):
-        with open(os.path.join(root, "misalignment.json")) as f:
-            lines += misalignment_lines(json.load(f))
+    if not ablations:
+        return []
+    return ["", "Closed-loop touch ablations (`reproduce.py touch-ablation`): each touch run "
+            "evaluated again on its evaluation seeds, shown as touch the episode's first frame "
+            "(frozen), another episode's first frame (swapped) or the resting gel (rest) at "
+            "every step; successes, and the paired difference from the observed touch with its "
+            "95 % interval.", ""] + touch_ablation_lines(ablations)
+
+
+def misalignment_lines(root) -> list:
+    path = os.path.join(root, "misalignment.json")
+    if not os.path.exists(path):
+        return []
+    m = read_json(path)
+    lines = ["", f"Pixel-contact misalignment: {m['pairs']} consecutive frame pairs of demos "
+             f"({', '.join(m['tasks'])}); correlation with the simulator's contact change "
+             f"(Pearson / Spearman). Figure: `{m['figure']}`.", "",
+             "| contact change | RGB pixel change | norm of Phi |", "|---|---|---|"]
+    for key, c in m.items():
+        if isinstance(c, dict):
+            lines.append(f"| {key} | {c['pixel'][0]:.2f} / {c['pixel'][1]:.2f} | "
+                         f"{c['phi'][0]:.2f} / {c['phi'][1]:.2f} |")
+    return lines
+
+
+def figure_lines(by, root, out) -> list:
+    """success.png, each cell's training seeds pooled, and the note on what its intervals mean."""
     bars = [{"label": f"{t} {v}", "successes": sum(sum(r["eval"]) for r in by[t, v].values()),
              "trials": sum(len(r["eval"]) for r in by[t, v].values()), "group": v}
-            for t in [*LADDER, *outside] for v in VARIANT_ORDER if (t, v) in by]
-    if bars:
-        fig = os.path.join(root, "success.png")
-        plots.results_bars(bars, fig, "evaluation seeds, training seeds pooled (Wilson: "
-                           "trials only)")
-        link = os.path.relpath(fig, os.path.dirname(out) or ".")
-        lines += ["", f"![success per task and variant]({link})", "",
-                  "The figure pools each cell's training seeds: its 95 % Wilson intervals cover "
-                  "the evaluation trials only, not the spread over training seeds."]
+            for t in [*LADDER, *OUTSIDE] for v in VARIANT_ORDER if (t, v) in by]
+    if not bars:
+        return []
+    fig = os.path.join(root, "success.png")
+    plots.results_bars(bars, fig, "evaluation seeds, training seeds pooled (Wilson: trials only)")
+    link = os.path.relpath(fig, os.path.dirname(out) or ".")
+    return ["", f"![success per task and variant]({link})", "",
+            "The figure pools each cell's training seeds: its 95 % Wilson intervals cover "
+            "the evaluation trials only, not the spread over training seeds."]
+
+
+def report(root=RESULTS_DIR, out="RESULTS.md"):
+    """RESULTS.md (and success.png) from the records under root/runs alone; returns the
+    markdown, the same bytes from any clone."""
+    records = load_records(root)
+    if not records:
+        print(f"no finished runs under {root}/")
+        return ""
+    kept = [r for r in records if left_out(r) is None]
+    by = {}
+    for r in kept:
+        by.setdefault((r["task"], r["variant"]), {})[r["seed"]] = r
+    seeds = sorted(set(SEEDS) | {r["seed"] for r in kept})
+    suite = {v: suite_runs(by, v) for v in VARIANT_ORDER
+             if all(v in LADDER[t] for t in TOUCH_TASKS)}
+    lines = [*preamble(root, records, kept, seeds), "## Evaluation seeds", "",
+             *success_table(by, suite, seeds, "eval"), "", "## Validation seeds", "",
+             "The recipe was chosen on these seeds, so they are no test of it.", "",
+             *success_table(by, suite, seeds, "validation"), *paired_lines(by, suite),
+             *screen_lines(by)]
+    for name in sorted(os.listdir(root)):
+        if name.startswith("agreement-"):
+            lines += agreement_lines(read_json(os.path.join(root, name)))
+    lines += ablation_lines(root) + misalignment_lines(root) + figure_lines(by, root, out)
     text = "\n".join(lines + [""])
     with open(out, "w") as f:
         f.write(text)
@@ -734,15 +687,13 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
     return text
 
 
+# ----------------------------------------------------------------------------- command line
 def options(argv=None):
     """The parsed command line, with the CI mode's and a schedule under test's settings. A bad
     value is refused here (cli.py) with argparse's usage and exit status 2, before any work."""
-    from tasks import TASKS
-
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("command", nargs="?", default="sweep",
-                   choices=("sweep", "report", "reliance", "misalignment", "agreement",
-                            "touch-ablation"))
+                   choices=("sweep", "report", "misalignment", "agreement", "touch-ablation"))
     p.add_argument("--tasks", type=cli.comma_list(cli.one_of(TASKS, "task"), "task"),
                    help="comma-separated (default: the ladder's, LADDER)")
     p.add_argument("--variants", type=cli.comma_list(cli.one_of(VARIANT_ORDER, "variant"),
@@ -757,8 +708,6 @@ def options(argv=None):
                         "takes about 20 hours of this machine, so a session sweeps a part")
     p.add_argument("--trials", type=cli.positive_int, default=EVAL_TRIALS)
     p.add_argument("--val-trials", type=cli.positive_int, default=VAL_TRIALS)
-    p.add_argument("--pairs", type=cli.positive_int, default=RELIANCE_PAIRS,
-                   help="reliance: episode pairs")
     p.add_argument("--frame-pairs", type=cli.positive_int, default=5000,
                    help="misalignment: frame pairs")
     p.add_argument("--windows", type=cli.positive_int, default=60,
@@ -766,8 +715,7 @@ def options(argv=None):
     p.add_argument("--results", default=RESULTS_DIR)
     p.add_argument("--report-to", default="RESULTS.md")
     p.add_argument("--small", action="store_true", help="a task, two variants, a few steps")
-    p.add_argument("--ckpt", type=cli.existing_path, help="reliance: the checkpoint")
-    p.add_argument("--out", help="reliance, touch-ablation: the file to write")
+    p.add_argument("--out", help="touch-ablation: the file to write")
     p.add_argument("--ablations", default=",".join(TOUCH_ABLATIONS), type=ablation_list,
                    help="touch-ablation: which of " + ", ".join(TOUCH_ABLATIONS) + " to run")
     p.add_argument("--steps", type=cli.positive_int, help="train this many steps, not the "
@@ -776,8 +724,6 @@ def options(argv=None):
     opts = p.parse_args(argv)
     if opts.small and opts.steps:  # --small brings its own 3 steps and folders
         p.error("--small excludes --steps: --small trains 3 steps into runs/rep-*-small")
-    if opts.command == "reliance" and not (opts.ckpt and opts.out):
-        p.error("reliance needs --ckpt and --out")
     opts.train_args, opts.demo_episodes, opts.suffix = [], 200, ""
     if opts.steps:  # kept apart: the preset's records never mix with another schedule's
         opts.train_args, opts.suffix = ["--steps", str(opts.steps)], f"-steps{opts.steps}"
@@ -788,7 +734,7 @@ def options(argv=None):
     if opts.small:
         opts.tasks = opts.tasks or ["peg"]
         opts.variants, opts.seeds, opts.workers = ["rgb", "full"], [42], 1
-        opts.trials, opts.val_trials, opts.pairs = 2, 1, 1
+        opts.trials, opts.val_trials = 2, 1
         opts.windows, opts.frame_pairs, opts.demo_episodes = 3, 40, 4
         opts.train_args = ["--steps", "3", "--episodes", "4", "--vae-steps", "2",
                            "--ckpt-every", "3", "--log-every", "1"]
@@ -798,34 +744,20 @@ def options(argv=None):
 
 def main(argv=None):
     opts = options(argv)
-    if opts.command == "reliance":
-        res = reliance(opts.ckpt, opts.pairs)
-        with open(opts.out, "w") as f:
-            json.dump(res, f)
-        print(res)
-    elif opts.command == "touch-ablation":
-        res = touch_ablation(opts)
-        text = "\n".join(touch_ablation_lines(res))
+    if opts.command == "touch-ablation":
+        text = "\n".join(touch_ablation_lines(touch_ablation(opts)))
         print(text)
         if opts.out:
             with open(opts.out, "w") as f:
                 f.write(text + "\n")
     elif opts.command == "misalignment":
-        from tasks import TASKS
-
-        res = misalignment(opts.tasks or list(TASKS), opts.frame_pairs)
-        os.makedirs(opts.results, exist_ok=True)
-        with open(os.path.join(opts.results, "misalignment.json"), "w") as f:
-            json.dump(res, f, indent=1)
-        print(json.dumps(res, indent=1))
+        write_json(os.path.join(opts.results, "misalignment.json"),
+                   misalignment(opts.tasks or list(TASKS), opts.frame_pairs))
     elif opts.command == "agreement":
-        os.makedirs(opts.results, exist_ok=True)
         for task in opts.tasks or ["peg"]:
             for seed in opts.seeds:
-                res = agreement(task, seed, opts.windows, suffix=opts.suffix)
-                with open(os.path.join(opts.results, f"agreement-{task}-s{seed}.json"), "w") as f:
-                    json.dump(res, f, indent=1)
-                print(json.dumps({k: v for k, v in res.items() if k != "scores"}, indent=1))
+                write_json(agreement_path(task, seed, opts.results),
+                           agreement(task, seed, opts.windows, suffix=opts.suffix))
     elif opts.command == "report":
         report(opts.results, opts.report_to)
     else:

@@ -2088,9 +2088,6 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
     assert sorted(records) == ["full", "rgb"]
     for r in records.values():
         assert len(r["eval"]) == 2 and len(r["validation"]) == 1 and r["steps"] == 3
-        assert set(r["reliance"]) == {"touch", "camera", "noise", "samples"}
-    assert records["rgb"]["reliance"]["touch"] == 0.0  # rgb has no touch to swap
-    assert records["full"]["reliance"]["noise"] > 0
     assert records["full"]["commit"] == reproduce.code_commit()
     text = (workdir / "RESULTS.md").read_text()
     assert "Left out (2): peg-full-s42 (" in text  # this commit is none of SAME_LOSSES
@@ -2146,8 +2143,7 @@ def _record(root, task, variant, seed, ok, validation, commit="d446dc6"):
     os.makedirs(os.path.join(root, "runs"), exist_ok=True)
     with open(reproduce.record_path(task, variant, seed, root), "w") as f:
         json.dump({"task": task, "variant": variant, "seed": seed, "commit": commit,
-                   "eval": [bool(x) for x in ok], "validation": [bool(x) for x in validation],
-                   "reliance": {"touch": 0.0, "camera": 1.0, "noise": 1.0}}, f)
+                   "eval": [bool(x) for x in ok], "validation": [bool(x) for x in validation]}, f)
 
 
 def test_report_keeps_the_control_task_out_of_the_suite(workdir):
@@ -2238,9 +2234,7 @@ def test_touch_ablation_runs_only_rest_where_episodes_start_without_contact(work
     assert asked == ["rest"] and list(res) == [("lift", "naive")]
     (row,) = reproduce.touch_ablation_lines(res)[2:]
     assert row.startswith("| lift | naive | 42 | 1 of 3 | = rest | = rest | 3 (+66.7, ")
-    with open("eval.json", "w") as f:  # retrained since: rest ran on the record's model
-        json.dump({"results": [{"success": True}] * 3}, f)
-    res = reproduce.touch_ablation(opts)
+    res = reproduce.touch_ablation(opts)  # written already: paired with the record, not rerun
     assert res["lift", "naive"]["observed"][42].tolist() == [False, True, False]
     assert len(asked) == 1
 
@@ -2255,35 +2249,6 @@ def test_touch_ablation_runs_only_rest_where_episodes_start_without_contact(work
     assert asked[1:] == ["frozen", "swapped"] and row.endswith(" | not run |")
     with pytest.raises(SystemExit):
         reproduce.options(["touch-ablation", "--ablations", "held"])
-
-
-def test_touch_ablations_of_a_retrain_pair_with_its_tracked_evaluation(workdir, monkeypatch):
-    """A checkpoint retrained since its record is another draw: its new ablations pair with its
-    own evaluation, copied beside them under the results, so a clone without runs/ pairs them
-    the same; without that copy they refuse, naming it, rather than pair with the record."""
-    import eval as evaluation
-    import reproduce
-
-    def fake_main(argv):
-        with open(argv[argv.index("--out") + 1], "w") as f:
-            json.dump({"results": [{"success": False}] * 3}, f)
-    monkeypatch.setattr(evaluation, "main", fake_main)
-    os.makedirs("res/runs")
-    os.makedirs("runs/r")
-    open("runs/r/ckpt.pt", "w").close()
-    with open("runs/r/eval.json", "w") as f:  # the retrain's evaluation, untracked
-        json.dump({"results": [{"success": True}] * 3}, f)
-    with open(reproduce.record_path("lift", "naive", 42, root="res"), "w") as f:
-        json.dump({"task": "lift", "variant": "naive", "seed": 42, "ckpt": "runs/r/ckpt.pt",
-                   "eval": [False, True, False]}, f)
-    reproduce.touch_ablation(reproduce.options(["touch-ablation", "--results", "res",
-                                                "--trials", "3"]))
-    os.remove("runs/r/eval.json")  # as in a clone
-    res = reproduce.load_touch_ablations("res", 3)
-    assert res["lift", "naive"]["observed"][42].tolist() == [True] * 3
-    os.remove(reproduce.ablation_path("lift", "naive", 42, "observed", "res"))
-    with pytest.raises(FileNotFoundError, match="lift-naive-s42-observed.json"):
-        reproduce.load_touch_ablations("res", 3)
 
 
 def test_report_from_the_tracked_records_alone_is_the_committed_one(workdir):
@@ -2351,12 +2316,11 @@ def test_reproduce_refuses_bad_flags_before_any_work(workdir, capsys):
     and the value, exit status 2."""
     import reproduce
 
-    counts = ("--workers", "--trials", "--val-trials", "--pairs", "--frame-pairs", "--windows",
-              "--steps")
+    counts = ("--workers", "--trials", "--val-trials", "--frame-pairs", "--windows", "--steps")
     bad = [(flag, value) for flag in counts for value in ("0", "-3", "two")]
     bad += [("--budget-min", "-1"), ("--budget-min", "soon"), ("--seeds", "-1"),
             ("--seeds", "x"), ("--seeds", "42,,43"), ("--tasks", "nope"),
-            ("--variants", "camera_first"), ("--ckpt", "missing.pt"), ("--ablations", "held")]
+            ("--variants", "camera_first"), ("--ablations", "held")]
     for flag, value in bad:
         with pytest.raises(SystemExit) as stop:
             reproduce.options([flag, value])
@@ -2364,9 +2328,6 @@ def test_reproduce_refuses_bad_flags_before_any_work(workdir, capsys):
         assert stop.value.code == 2 and err.startswith("usage:"), (flag, value)
         (line,) = [x for x in err.splitlines() if "error:" in x]
         assert f"error: argument {flag}: " in line and repr(value) in line, line
-    with pytest.raises(SystemExit) as stop:
-        reproduce.options(["reliance", "--out", "r.json"])  # no checkpoint to probe
-    assert stop.value.code == 2 and "--ckpt" in capsys.readouterr().err
     opts = reproduce.options(["--budget-min", "0", "--seeds", "0,43", "--tasks", "usb,peg",
                               "--variants", "rgb,full"])
     assert (opts.budget_min, opts.seeds, opts.tasks) == (0, [0, 43], ["usb", "peg"])
