@@ -50,7 +50,8 @@ LADDER = {"peg": VARIANT_ORDER[:6], "search": VARIANT_ORDER[:6],
           "lift": VARIANT_ORDER[:4], "sort": VARIANT_ORDER[:4], "pick": ("rgb", "full")}
 KIND_FIRST = ("peg", "search", "sort", "lift")  # insertion, search, property, force; then the rest
 TOUCH_TASKS = [t for t in LADDER if TASKS[t].needs_touch]  # the suite's
-OUTSIDE = [t for t in TASKS if t not in LADDER]  # join the ladder only above JOIN_SHARE
+LABELS = {t: t if TASKS[t].needs_touch else f"{t} (control)" for t in TASKS}
+OUTSIDE = [t for t in TASKS if t not in LADDER]
 JOIN_SEED, JOIN_SHARE = 42, 0.05  # a task outside LADDER joins it above this validation share
 # The commits whose loss fixture equals today's code: the report counts only their records.
 SAME_LOSSES = ("8e5a317", "3b87e3c", "588102c", "d446dc6")
@@ -90,12 +91,22 @@ def run_name(task, variant, seed, suffix=""):
     return f"rep-{task}-{variant}-s{seed}{suffix}"
 
 
+def read_json(path):
+    with open(path) as f:
+        return json.load(f)
+
+
 def write_json(path, obj):
     """Whole or not at all: a sweep stopped mid-write leaves no half record to skip."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     with open(path + ".tmp", "w") as f:
         json.dump(obj, f, indent=1)
     os.replace(path + ".tmp", path)
+
+
+def eval_successes(path) -> list:
+    """The per-trial successes of an `eval.py` JSON."""
+    return [t["success"] for t in read_json(path)["results"]]
 
 
 def run(script, args, log):
@@ -108,34 +119,12 @@ def run(script, args, log):
                        env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
-def eval_successes(path) -> list:
-    """The per-trial successes of an `eval.py` JSON."""
-    with open(path) as f:
-        return [t["success"] for t in json.load(f)["results"]]
-
-
-def evaluate(task, ckpt, split, trials, log) -> list:
-    """A checkpoint's per-trial successes on the evaluation or the validation seeds."""
-    path = os.path.join(os.path.dirname(ckpt), f"{split}.json")
-    run("eval.py", ["--task", task, "--ckpt", ckpt, "--trials", str(trials), "--no-video",
-                    "--out", path, *(["--validation"] if split == "validation" else [])], log)
-    return eval_successes(path)
-
-
 def recipe(ckpt_path) -> dict:
     """What a run trained with: train.py's arguments that set the recipe, and its dtype."""
     args = torch.load(ckpt_path, map_location="cpu", weights_only=False)["args"]
     keys = ("steps", "batch_size", "lr", "episodes", "vae_steps", "vae_phi", "ema", "set",
             "dtype_used")
     return {k: args.get(k) for k in keys}
-
-
-def training_log(run_dir):
-    """The last row of train.py's log, and the minutes its steps took (across resumes too)."""
-    with open(os.path.join(run_dir, "log.jsonl")) as f:
-        rows = [json.loads(line) for line in f]
-    steps = np.diff([0] + [r["step"] for r in rows])
-    return rows[-1], float(np.dot(steps, [r["ms_per_step"] for r in rows])) / 60_000
 
 
 def one_run(task, variant, seed, opts):
@@ -151,12 +140,19 @@ def one_run(task, variant, seed, opts):
     run("train.py", ["--tiny", "--tasks", task, "--variant", variant, "--seed", str(seed),
                      "--name", name, "--threads", "1", "--resume", *opts.train_args], log)
     ckpt = os.path.join(run_dir, "ckpt.pt")
-    evals = {split: evaluate(task, ckpt, split, trials, log)
-             for split, trials in (("eval", opts.trials), ("validation", opts.val_trials))}
-    last, train_min = training_log(run_dir)
+    evals = {}
+    for split, trials in (("eval", opts.trials), ("validation", opts.val_trials)):
+        path = os.path.join(run_dir, f"{split}.json")
+        run("eval.py", ["--task", task, "--ckpt", ckpt, "--trials", str(trials), "--no-video",
+                        "--out", path, *(["--validation"] if split == "validation" else [])], log)
+        evals[split] = eval_successes(path)
+    with open(os.path.join(run_dir, "log.jsonl")) as f:
+        rows = [json.loads(line) for line in f]
+    steps = np.diff([0] + [r["step"] for r in rows])  # across resumes too
+    train_min = float(np.dot(steps, [r["ms_per_step"] for r in rows])) / 60_000
     write_json(out, {"task": task, "variant": variant, "seed": seed,
-                     "envs_version": envs.VERSION, "steps": last["step"],
-                     "final_loss": last["loss"], "train_minutes": round(train_min, 1),
+                     "envs_version": envs.VERSION, "steps": rows[-1]["step"],
+                     "final_loss": rows[-1]["loss"], "train_minutes": round(train_min, 1),
                      "eval_seeds": "eval.EVAL_SEED_BASE + i", "eval": evals["eval"],
                      "validation": evals["validation"], "execute": "the preset's (tiny: 2)",
                      "weights": "raw", "ckpt": ckpt, "commit": commit, "recipe": recipe(ckpt),
@@ -165,6 +161,7 @@ def one_run(task, variant, seed, opts):
 
 
 def sweep(opts):
+    """The plan's runs not yet recorded, then the analyses they allow, then the report."""
     tasks = opts.tasks or list(LADDER)
     runs = plan(tasks, opts.variants, opts.seeds)
     todo = [r for r in runs if not os.path.exists(record_path(*r, root=opts.results))]
@@ -186,26 +183,13 @@ def sweep(opts):
     with ThreadPoolExecutor(opts.workers) as pool:
         for _ in pool.map(work, todo):
             pass
-    diagnostics(tasks, opts)
+    agreements(tasks, opts)
+    if not opts.steps:  # model-free: the preset's sweep has it
+        misalignment_once(tasks, opts)
     report(opts.results, opts.report_to)
 
 
-def diagnostics(tasks, opts):
-    """Table 3's agreement for every (task, seed) with rgb and at least one more run of the
-    paper's ladder (VARIANT_ORDER[:4]) finished, over all of them; then the misalignment once."""
-    for task in tasks:
-        for seed in opts.seeds:
-            ladder = [v for v in VARIANT_ORDER[:4]
-                      if os.path.exists(record_path(task, v, seed, opts.results))]
-            if "rgb" in ladder and len(ladder) > 1:
-                update_agreement(task, seed, ladder, opts)
-    out = os.path.join(opts.results, "misalignment.json")
-    if not os.path.exists(out) and not opts.steps:  # model-free: the preset's sweep has it
-        write_json(out, misalignment(tasks, opts.frame_pairs, episodes=opts.demo_episodes,
-                                     out_dir=opts.results))
-        print(f"wrote {out}", flush=True)
-
-
+# ----------------------------------------------------------------------------- agreement
 def agreement_path(task, seed, root):
     return os.path.join(root, f"agreement-{task}-s{seed}.json")
 
@@ -215,24 +199,29 @@ def agreement_models(res) -> set:
     return {"rgb"} | {k.split(" vs ")[0] for k in res["scores"]}
 
 
-def update_agreement(task, seed, ladder, opts):
-    """The agreement of these finished variants, unless one written already scores them all
-    (a later call that finished more of the ladder rewrites it)."""
-    out = agreement_path(task, seed, opts.results)
-    if os.path.exists(out):
-        with open(out) as f:
-            if agreement_models(json.load(f)) >= set(ladder):
-                return
-    ckpts = [os.path.join("runs", run_name(task, v, seed, opts.suffix), "ckpt.pt")
-             for v in ladder]
-    if not all(map(os.path.exists, ckpts)):  # records committed, checkpoints elsewhere
-        print(f"skipped {out}: needs {', '.join(ckpts)}", flush=True)
-        return
-    write_json(out, agreement(task, seed, opts.windows, suffix=opts.suffix, variants=ladder))
-    print(f"wrote {out}", flush=True)
+def agreements(tasks, opts):
+    """Table 3's agreement for every (task, seed) with rgb and at least one more run of the
+    paper's ladder (VARIANT_ORDER[:4]) recorded, over all of them: written once, and again when
+    more of the ladder has finished."""
+    for task in tasks:
+        for seed in opts.seeds:
+            out = agreement_path(task, seed, opts.results)
+            ladder = [v for v in VARIANT_ORDER[:4]
+                      if os.path.exists(record_path(task, v, seed, opts.results))]
+            if "rgb" not in ladder or len(ladder) < 2:
+                continue
+            if os.path.exists(out) and agreement_models(read_json(out)) >= set(ladder):
+                continue  # it scores every finished variant already
+            ckpts = [os.path.join("runs", run_name(task, v, seed, opts.suffix), "ckpt.pt")
+                     for v in ladder]
+            if not all(map(os.path.exists, ckpts)):  # records committed, checkpoints elsewhere
+                print(f"skipped {out}: needs {', '.join(ckpts)}", flush=True)
+                continue
+            write_json(out, agreement(task, seed, opts.windows, suffix=opts.suffix,
+                                      variants=ladder))
+            print(f"wrote {out}", flush=True)
 
 
-# ----------------------------------------------------------------------------- agreement
 def held_out_episodes(task, n, size, offset):
     """Tactile-blind expert rollouts (actions independent of the hidden answer) on validation
     seeds VALIDATION_SEED_BASE + offset + i, which no evaluation uses: [[obs, ...], ...]."""
@@ -358,6 +347,15 @@ def misalignment(tasks, pairs=5000, seed=42, episodes=200, out_dir=RESULTS_DIR):
     return result
 
 
+def misalignment_once(tasks, opts):
+    """The misalignment over these tasks' demos, unless measured already (it needs no model)."""
+    out = os.path.join(opts.results, "misalignment.json")
+    if not os.path.exists(out):
+        write_json(out, misalignment(tasks, opts.frame_pairs, episodes=opts.demo_episodes,
+                                     out_dir=opts.results))
+        print(f"wrote {out}", flush=True)
+
+
 # ----------------------------------------------------------------------------- touch ablations
 def ablation_path(task, variant, seed, touch, root=RESULTS_DIR):
     return os.path.join(root, "touch-ablation", f"{task}-{variant}-s{seed}-{touch}.json")
@@ -367,14 +365,6 @@ def ablation_list(text) -> list:
     """--ablations: a comma-separated subset of TOUCH_ABLATIONS, kept in their order."""
     asked = cli.comma_list(cli.one_of(TOUCH_ABLATIONS, "ablation"), "ablation")(text)
     return [a for a in TOUCH_ABLATIONS if a in asked]
-
-
-def to_ablate(record, opts) -> bool:
-    """A touch run that the options name, its checkpoint on disk."""
-    return (record["variant"] != "rgb" and record["variant"] in opts.variants
-            and record["seed"] in opts.seeds
-            and (not opts.tasks or record["task"] in opts.tasks)
-            and os.path.exists(record["ckpt"]))
 
 
 def starts_at_rest(task, trials) -> bool:
@@ -393,7 +383,11 @@ def touch_ablation(opts):
     ablation, skipped when written. Where every episode starts out of contact the first frame
     is the resting gel, so only rest runs; elsewhere `opts.ablations` picks."""
     chosen, at_rest = set(), {}
-    for r in [r for r in load_records(opts.results) if to_ablate(r, opts)]:
+    for r in load_records(opts.results):
+        if (r["variant"] == "rgb" or r["variant"] not in opts.variants
+                or r["seed"] not in opts.seeds or (opts.tasks and r["task"] not in opts.tasks)
+                or not os.path.exists(r["ckpt"])):
+            continue
         if r["task"] not in at_rest:
             at_rest[r["task"]] = starts_at_rest(r["task"], opts.trials)
         for touch in ("rest",) if at_rest[r["task"]] else opts.ablations:
@@ -478,11 +472,6 @@ def load_records(root=RESULTS_DIR):
     return [read_json(os.path.join(folder, name)) for name in names if name.endswith(".json")]
 
 
-def read_json(path):
-    with open(path) as f:
-        return json.load(f)
-
-
 def left_out(record):
     """Why the report leaves a record out, or None: it counts only what code with today's
     losses made (SAME_LOSSES), and no commit names uncommitted code."""
@@ -518,10 +507,6 @@ def suite_runs(by, variant):
                 for split in ("eval", "validation")} for s in sorted(have)}
 
 
-def label(task) -> str:
-    return task if TASKS[task].needs_touch else f"{task} (control)"
-
-
 def preamble(root, records, kept, seeds) -> list:
     """What the report counts, what it leaves out and why, and how to read a cell."""
     gone = [f"{r['task']}-{r['variant']}-s{r['seed']} ({left_out(r)})" for r in records
@@ -546,7 +531,7 @@ def success_table(by, suite, seeds, split) -> list:
     for t in LADDER:
         cells = [seed_counts(by.get((t, v), {}), split, seeds)
                  if v in LADDER[t] or (t, v) in by else "" for v in variants]
-        lines.append(f"| {label(t)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {LABELS[t]} | " + " | ".join(cells) + " |")
     cells = [seed_counts(suite[v], split, seeds) if v in suite else "" for v in variants]
     return lines + ["| **suite** | " + " | ".join(cells) + " |"]
 
@@ -561,7 +546,7 @@ def paired_lines(by, suite) -> list:
              "| difference | task | training seeds | trials a seed | mean (points) "
              "| 95 % interval |", "|---|---|---|---|---|---|"]
     for a, b in PAIRS:
-        cells = [(label(t), by.get((t, a), {}), by.get((t, b), {})) for t in LADDER]
+        cells = [(LABELS[t], by.get((t, a), {}), by.get((t, b), {})) for t in LADDER]
         for name, x, y in cells + [("suite", suite.get(a, {}), suite.get(b, {}))]:
             d = paired_bootstrap({s: r["eval"] for s, r in x.items()},
                                  {s: r["eval"] for s, r in y.items()})
@@ -693,19 +678,16 @@ def options(argv=None):
     value is refused here (cli.py) with argparse's usage and exit status 2, before any work."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("command", nargs="?", default="sweep",
-                   choices=("sweep", "report", "misalignment", "agreement", "touch-ablation"))
+                   choices=("sweep", "report", "agreement", "misalignment", "touch-ablation"))
     p.add_argument("--tasks", type=cli.comma_list(cli.one_of(TASKS, "task"), "task"),
                    help="comma-separated (default: the ladder's, LADDER)")
     p.add_argument("--variants", type=cli.comma_list(cli.one_of(VARIANT_ORDER, "variant"),
-                                                     "variant"), default=list(VARIANT_ORDER),
-                   help="no_videoclean comes last of all (the issue's 'if the budget allows')")
+                                                     "variant"), default=list(VARIANT_ORDER))
     p.add_argument("--seeds", type=cli.comma_list(cli.nonnegative_int, "seed"),
                    default=list(SEEDS), help="training seeds, comma-separated")
-    p.add_argument("--workers", type=cli.positive_int, default=2,
-                   help="runs side by side, a thread each")
+    p.add_argument("--workers", type=cli.positive_int, default=2, help="runs side by side")
     p.add_argument("--budget-min", type=cli.number(float, 0), default=120,
-                   help="start no run after this many minutes (0: no limit); the whole plan "
-                        "takes about 20 hours of this machine, so a session sweeps a part")
+                   help="start no run after this many minutes (0: no limit)")
     p.add_argument("--trials", type=cli.positive_int, default=EVAL_TRIALS)
     p.add_argument("--val-trials", type=cli.positive_int, default=VAL_TRIALS)
     p.add_argument("--frame-pairs", type=cli.positive_int, default=5000,
@@ -750,14 +732,14 @@ def main(argv=None):
         if opts.out:
             with open(opts.out, "w") as f:
                 f.write(text + "\n")
-    elif opts.command == "misalignment":
-        write_json(os.path.join(opts.results, "misalignment.json"),
-                   misalignment(opts.tasks or list(TASKS), opts.frame_pairs))
-    elif opts.command == "agreement":
+    elif opts.command == "agreement":  # the variants of VARIANT_ORDER[:4], written again
         for task in opts.tasks or ["peg"]:
             for seed in opts.seeds:
                 write_json(agreement_path(task, seed, opts.results),
                            agreement(task, seed, opts.windows, suffix=opts.suffix))
+    elif opts.command == "misalignment":  # every task by default, measured again
+        write_json(os.path.join(opts.results, "misalignment.json"),
+                   misalignment(opts.tasks or list(TASKS), opts.frame_pairs))
     elif opts.command == "report":
         report(opts.results, opts.report_to)
     else:

@@ -2277,7 +2277,6 @@ def test_agreement_is_rewritten_when_the_ladder_grows(workdir, monkeypatch):
                                                        if v != "rgb"}}
     monkeypatch.setattr(reproduce, "agreement", fake_agreement)
     os.makedirs("res/runs")
-    open("res/misalignment.json", "w").close()  # measured once already
     with open("res/agreement-peg-s42.json", "w") as f:
         json.dump({"scores": {"full vs rgb": {}, "full vs truth": {}}}, f)
     for v in ("rgb", "full", "naive", "videoclean"):
@@ -2286,11 +2285,11 @@ def test_agreement_is_rewritten_when_the_ladder_grows(workdir, monkeypatch):
         open(f"runs/rep-peg-{v}-s42/ckpt.pt", "w").close()
     opts = reproduce.options(["--seeds", "42", "--variants", "naive,videoclean", "--results",
                               "res", "--windows", "3"])
-    reproduce.diagnostics(["peg"], opts)
+    reproduce.agreements(["peg"], opts)
     assert calls == [("rgb", "naive", "videoclean", "full")]
     with open("res/agreement-peg-s42.json") as f:
         assert reproduce.agreement_models(json.load(f)) == {"rgb", "full", "naive", "videoclean"}
-    reproduce.diagnostics(["peg"], opts)
+    reproduce.agreements(["peg"], opts)
     assert len(calls) == 1  # complete now: not recomputed
 
 
