@@ -5,7 +5,6 @@
     python reproduce.py report              # RESULTS.md and figures from what has finished
     python reproduce.py touch-ablation      # the touch runs again, their touch frozen or swapped
     python reproduce.py --small             # a task, two variants, a few steps (the test)
-    python reproduce.py --steps 12000       # the same plan at another schedule, kept apart
 
 Each run trains one (task, variant, training seed) with the default tiny recipe, then
 evaluates it on 100 evaluation seeds and 50 validation seeds. A run's record lands in
@@ -86,8 +85,7 @@ def record_path(task, variant, seed, root=RESULTS_DIR):
 
 
 def run_name(task, variant, seed, suffix=""):
-    """The run's folder under runs/ (suffix '-small' for the CI mode, '-steps<n>' for a
-    schedule under test)."""
+    """The run's folder under runs/ (suffix '-small': the CI mode's)."""
     return f"rep-{task}-{variant}-s{seed}{suffix}"
 
 
@@ -184,8 +182,7 @@ def sweep(opts):
         for _ in pool.map(work, todo):
             pass
     agreements(tasks, opts)
-    if not opts.steps:  # model-free: the preset's sweep has it
-        misalignment_once(tasks, opts)
+    misalignment_once(tasks, opts)
     report(opts.results, opts.report_to)
 
 
@@ -674,8 +671,8 @@ def report(root=RESULTS_DIR, out="RESULTS.md"):
 
 # ----------------------------------------------------------------------------- command line
 def options(argv=None):
-    """The parsed command line, with the CI mode's and a schedule under test's settings. A bad
-    value is refused here (cli.py) with argparse's usage and exit status 2, before any work."""
+    """The parsed command line, with the CI mode's settings. A bad value is refused here
+    (cli.py) with argparse's usage and exit status 2, before any work."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("command", nargs="?", default="sweep",
                    choices=("sweep", "report", "agreement", "misalignment", "touch-ablation"))
@@ -700,19 +697,8 @@ def options(argv=None):
     p.add_argument("--out", help="touch-ablation: the file to write")
     p.add_argument("--ablations", default=",".join(TOUCH_ABLATIONS), type=ablation_list,
                    help="touch-ablation: which of " + ", ".join(TOUCH_ABLATIONS) + " to run")
-    p.add_argument("--steps", type=cli.positive_int, help="train this many steps, not the "
-                   "preset's 6000: a schedule under test, with its own runs/rep-*-steps<n> and "
-                   "results/steps-<n>/")
     opts = p.parse_args(argv)
-    if opts.small and opts.steps:  # --small brings its own 3 steps and folders
-        p.error("--small excludes --steps: --small trains 3 steps into runs/rep-*-small")
     opts.train_args, opts.demo_episodes, opts.suffix = [], 200, ""
-    if opts.steps:  # kept apart: the preset's records never mix with another schedule's
-        opts.train_args, opts.suffix = ["--steps", str(opts.steps)], f"-steps{opts.steps}"
-        if opts.results == RESULTS_DIR:
-            opts.results = os.path.join(RESULTS_DIR, f"steps-{opts.steps}")
-        if opts.report_to == "RESULTS.md":
-            opts.report_to = os.path.join(opts.results, "RESULTS.md")
     if opts.small:
         opts.tasks = opts.tasks or ["peg"]
         opts.variants, opts.seeds, opts.workers = ["rgb", "full"], [42], 1

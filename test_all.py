@@ -2293,29 +2293,12 @@ def test_agreement_is_rewritten_when_the_ladder_grows(workdir, monkeypatch):
     assert len(calls) == 1  # complete now: not recomputed
 
 
-def test_reproduce_keeps_another_schedule_apart():
-    """--steps trains the same plan longer into its own runs and records, never the preset's."""
-    import reproduce
-
-    preset = reproduce.options([])
-    assert (preset.results, preset.report_to, preset.suffix) == ("results", "RESULTS.md", "")
-    assert preset.train_args == []
-    longer = reproduce.options(["--steps", "12000"])
-    assert longer.train_args == ["--steps", "12000"] and longer.suffix == "-steps12000"
-    assert longer.results == os.path.join("results", "steps-12000")
-    assert longer.report_to == os.path.join("results", "steps-12000", "RESULTS.md")
-    assert reproduce.run_name("peg", "full", 42, longer.suffix) == "rep-peg-full-s42-steps12000"
-    assert reproduce.options(["--steps", "12000", "--results", "r"]).results == "r"
-    with pytest.raises(SystemExit):
-        reproduce.options(["--small", "--steps", "12000"])
-
-
 def test_reproduce_refuses_bad_flags_before_any_work(workdir, capsys):
     """Each bad value gets argparse's answer at parse time: the usage, one line naming the flag
     and the value, exit status 2."""
     import reproduce
 
-    counts = ("--workers", "--trials", "--val-trials", "--frame-pairs", "--windows", "--steps")
+    counts = ("--workers", "--trials", "--val-trials", "--frame-pairs", "--windows")
     bad = [(flag, value) for flag in counts for value in ("0", "-3", "two")]
     bad += [("--budget-min", "-1"), ("--budget-min", "soon"), ("--seeds", "-1"),
             ("--seeds", "x"), ("--seeds", "42,,43"), ("--tasks", "nope"),
