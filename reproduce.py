@@ -187,10 +187,6 @@ def sweep(opts):
 
 
 # ----------------------------------------------------------------------------- agreement
-def agreement_path(task, seed, root):
-    return os.path.join(root, f"agreement-{task}-s{seed}.json")
-
-
 def agreement_models(res) -> set:
     """The variants an agreement result scores ('full vs rgb' -> full; rgb is the reference)."""
     return {"rgb"} | {k.split(" vs ")[0] for k in res["scores"]}
@@ -202,7 +198,7 @@ def agreements(tasks, opts):
     more of the ladder has finished."""
     for task in tasks:
         for seed in opts.seeds:
-            out = agreement_path(task, seed, opts.results)
+            out = os.path.join(opts.results, f"agreement-{task}-s{seed}.json")
             ladder = [v for v in VARIANT_ORDER[:4]
                       if os.path.exists(record_path(task, v, seed, opts.results))]
             if "rgb" not in ladder or len(ladder) < 2:
@@ -323,7 +319,7 @@ def frame_pair_changes(e, t):
 
 
 def misalignment(tasks, pairs=5000, seed=42, episodes=200, out_dir=RESULTS_DIR):
-    """Sec. 5's pixel-contact misalignment: over `pairs` consecutive frame pairs of demos
+    """Sec. 3.2's pixel-contact misalignment: over `pairs` consecutive frame pairs of demos
     (drawn evenly over the tasks), how RGB pixel change and ||Phi|| track contact change."""
     rng = np.random.default_rng(seed)
     rows = []
@@ -675,7 +671,8 @@ def options(argv=None):
     (cli.py) with argparse's usage and exit status 2, before any work."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("command", nargs="?", default="sweep",
-                   choices=("sweep", "report", "agreement", "misalignment", "touch-ablation"))
+                   choices=("sweep", "report", "agreement", "misalignment", "touch-ablation"),
+                   help="agreement, misalignment: the sweep's analyses alone, where due")
     p.add_argument("--tasks", type=cli.comma_list(cli.one_of(TASKS, "task"), "task"),
                    help="comma-separated (default: the ladder's, LADDER)")
     p.add_argument("--variants", type=cli.comma_list(cli.one_of(VARIANT_ORDER, "variant"),
@@ -718,14 +715,10 @@ def main(argv=None):
         if opts.out:
             with open(opts.out, "w") as f:
                 f.write(text + "\n")
-    elif opts.command == "agreement":  # the variants of VARIANT_ORDER[:4], written again
-        for task in opts.tasks or ["peg"]:
-            for seed in opts.seeds:
-                write_json(agreement_path(task, seed, opts.results),
-                           agreement(task, seed, opts.windows, suffix=opts.suffix))
-    elif opts.command == "misalignment":  # every task by default, measured again
-        write_json(os.path.join(opts.results, "misalignment.json"),
-                   misalignment(opts.tasks or list(TASKS), opts.frame_pairs))
+    elif opts.command == "agreement":
+        agreements(opts.tasks or list(LADDER), opts)
+    elif opts.command == "misalignment":
+        misalignment_once(opts.tasks or list(TASKS), opts)
     elif opts.command == "report":
         report(opts.results, opts.report_to)
     else:
