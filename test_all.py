@@ -2222,9 +2222,6 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
     assert sorted(records) == ["full", "rgb"]
     for r in records.values():
         assert len(r["eval"]) == 2 and len(r["validation"]) == 1 and r["steps"] == 3
-        assert set(r["reliance"]) == {"touch", "camera", "noise", "samples"}
-    assert records["rgb"]["reliance"]["touch"] == 0.0  # rgb has no touch to swap
-    assert records["full"]["reliance"]["noise"] > 0
     assert records["full"]["commit"] == reproduce.code_commit()
     text = (workdir / "RESULTS.md").read_text()
     assert "Left out (2): peg-full-s42 (" in text  # this commit is none of SAME_LOSSES
@@ -2280,8 +2277,7 @@ def _record(root, task, variant, seed, ok, validation, commit="d446dc6"):
     os.makedirs(os.path.join(root, "runs"), exist_ok=True)
     with open(reproduce.record_path(task, variant, seed, root), "w") as f:
         json.dump({"task": task, "variant": variant, "seed": seed, "commit": commit,
-                   "eval": [bool(x) for x in ok], "validation": [bool(x) for x in validation],
-                   "reliance": {"touch": 0.0, "camera": 1.0, "noise": 1.0}}, f)
+                   "eval": [bool(x) for x in ok], "validation": [bool(x) for x in validation]}, f)
 
 
 def test_report_keeps_the_control_task_out_of_the_suite(workdir):
@@ -2372,9 +2368,7 @@ def test_touch_ablation_runs_only_rest_where_episodes_start_without_contact(work
     assert asked == ["rest"] and list(res) == [("lift", "naive")]
     (row,) = reproduce.touch_ablation_lines(res)[2:]
     assert row.startswith("| lift | naive | 42 | 1 of 3 | = rest | = rest | 3 (+66.7, ")
-    with open("eval.json", "w") as f:  # retrained since: rest ran on the record's model
-        json.dump({"results": [{"success": True}] * 3}, f)
-    res = reproduce.touch_ablation(opts)
+    res = reproduce.touch_ablation(opts)  # written already: paired with the record, not rerun
     assert res["lift", "naive"]["observed"][42].tolist() == [False, True, False]
     assert len(asked) == 1
 
@@ -2389,35 +2383,6 @@ def test_touch_ablation_runs_only_rest_where_episodes_start_without_contact(work
     assert asked[1:] == ["frozen", "swapped"] and row.endswith(" | not run |")
     with pytest.raises(SystemExit):
         reproduce.options(["touch-ablation", "--ablations", "held"])
-
-
-def test_touch_ablations_of_a_retrain_pair_with_its_tracked_evaluation(workdir, monkeypatch):
-    """A checkpoint retrained since its record is another draw: its new ablations pair with its
-    own evaluation, copied beside them under the results, so a clone without runs/ pairs them
-    the same; without that copy they refuse, naming it, rather than pair with the record."""
-    import eval as evaluation
-    import reproduce
-
-    def fake_main(argv):
-        with open(argv[argv.index("--out") + 1], "w") as f:
-            json.dump({"results": [{"success": False}] * 3}, f)
-    monkeypatch.setattr(evaluation, "main", fake_main)
-    os.makedirs("res/runs")
-    os.makedirs("runs/r")
-    open("runs/r/ckpt.pt", "w").close()
-    with open("runs/r/eval.json", "w") as f:  # the retrain's evaluation, untracked
-        json.dump({"results": [{"success": True}] * 3}, f)
-    with open(reproduce.record_path("lift", "naive", 42, root="res"), "w") as f:
-        json.dump({"task": "lift", "variant": "naive", "seed": 42, "ckpt": "runs/r/ckpt.pt",
-                   "eval": [False, True, False]}, f)
-    reproduce.touch_ablation(reproduce.options(["touch-ablation", "--results", "res",
-                                                "--trials", "3"]))
-    os.remove("runs/r/eval.json")  # as in a clone
-    res = reproduce.load_touch_ablations("res", 3)
-    assert res["lift", "naive"]["observed"][42].tolist() == [True] * 3
-    os.remove(reproduce.ablation_path("lift", "naive", 42, "observed", "res"))
-    with pytest.raises(FileNotFoundError, match="lift-naive-s42-observed.json"):
-        reproduce.load_touch_ablations("res", 3)
 
 
 def test_report_from_the_tracked_records_alone_is_the_committed_one(workdir):
@@ -2446,7 +2411,6 @@ def test_agreement_is_rewritten_when_the_ladder_grows(workdir, monkeypatch):
                                                        if v != "rgb"}}
     monkeypatch.setattr(reproduce, "agreement", fake_agreement)
     os.makedirs("res/runs")
-    open("res/misalignment.json", "w").close()  # measured once already
     with open("res/agreement-peg-s42.json", "w") as f:
         json.dump({"scores": {"full vs rgb": {}, "full vs truth": {}}}, f)
     for v in ("rgb", "full", "naive", "videoclean"):
@@ -2455,29 +2419,12 @@ def test_agreement_is_rewritten_when_the_ladder_grows(workdir, monkeypatch):
         open(f"runs/rep-peg-{v}-s42/ckpt.pt", "w").close()
     opts = reproduce.options(["--seeds", "42", "--variants", "naive,videoclean", "--results",
                               "res", "--windows", "3"])
-    reproduce.diagnostics(["peg"], opts)
+    reproduce.agreements(["peg"], opts)
     assert calls == [("rgb", "naive", "videoclean", "full")]
     with open("res/agreement-peg-s42.json") as f:
         assert reproduce.agreement_models(json.load(f)) == {"rgb", "full", "naive", "videoclean"}
-    reproduce.diagnostics(["peg"], opts)
+    reproduce.agreements(["peg"], opts)
     assert len(calls) == 1  # complete now: not recomputed
-
-
-def test_reproduce_keeps_another_schedule_apart():
-    """--steps trains the same plan longer into its own runs and records, never the preset's."""
-    import reproduce
-
-    preset = reproduce.options([])
-    assert (preset.results, preset.report_to, preset.suffix) == ("results", "RESULTS.md", "")
-    assert preset.train_args == []
-    longer = reproduce.options(["--steps", "12000"])
-    assert longer.train_args == ["--steps", "12000"] and longer.suffix == "-steps12000"
-    assert longer.results == os.path.join("results", "steps-12000")
-    assert longer.report_to == os.path.join("results", "steps-12000", "RESULTS.md")
-    assert reproduce.run_name("peg", "full", 42, longer.suffix) == "rep-peg-full-s42-steps12000"
-    assert reproduce.options(["--steps", "12000", "--results", "r"]).results == "r"
-    with pytest.raises(SystemExit):
-        reproduce.options(["--small", "--steps", "12000"])
 
 
 def test_reproduce_refuses_bad_flags_before_any_work(workdir, capsys):
@@ -2485,12 +2432,11 @@ def test_reproduce_refuses_bad_flags_before_any_work(workdir, capsys):
     and the value, exit status 2."""
     import reproduce
 
-    counts = ("--workers", "--trials", "--val-trials", "--pairs", "--frame-pairs", "--windows",
-              "--steps")
+    counts = ("--workers", "--trials", "--val-trials", "--frame-pairs", "--windows")
     bad = [(flag, value) for flag in counts for value in ("0", "-3", "two")]
     bad += [("--budget-min", "-1"), ("--budget-min", "soon"), ("--seeds", "-1"),
             ("--seeds", "x"), ("--seeds", "42,,43"), ("--tasks", "nope"),
-            ("--variants", "camera_first"), ("--ckpt", "missing.pt"), ("--ablations", "held")]
+            ("--variants", "camera_first"), ("--ablations", "held")]
     for flag, value in bad:
         with pytest.raises(SystemExit) as stop:
             reproduce.options([flag, value])
@@ -2498,9 +2444,6 @@ def test_reproduce_refuses_bad_flags_before_any_work(workdir, capsys):
         assert stop.value.code == 2 and err.startswith("usage:"), (flag, value)
         (line,) = [x for x in err.splitlines() if "error:" in x]
         assert f"error: argument {flag}: " in line and repr(value) in line, line
-    with pytest.raises(SystemExit) as stop:
-        reproduce.options(["reliance", "--out", "r.json"])  # no checkpoint to probe
-    assert stop.value.code == 2 and "--ckpt" in capsys.readouterr().err
     opts = reproduce.options(["--budget-min", "0", "--seeds", "0,43", "--tasks", "usb,peg",
                               "--variants", "rgb,full"])
     assert (opts.budget_min, opts.seeds, opts.tasks) == (0, [0, 43], ["usb", "peg"])
