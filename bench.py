@@ -6,13 +6,10 @@
     python bench.py env-speed [--steps 300]    # control steps/s, tiny and 320x160
     python bench.py certificate [--tasks peg,lift] [--episodes 200] [--seeds 50]
                                                # what camera, state and touch reveal, per task
-
-Figures for the whole default run (wall time, peak memory) come from timing the run itself:
-    /usr/bin/time -v python train.py --tiny     # 'Maximum resident set size'
+The whole default run's wall time and peak memory: /usr/bin/time -v python train.py --tiny
 """
 
 import argparse
-import functools
 import gc
 import os
 import statistics
@@ -26,9 +23,9 @@ from torch.utils.flop_counter import FlopCounterMode
 import cli
 import envs
 from attention import attend, logit_mask
+from data import example_batch
 from tactile_wam import Config, TactileWAM
 from tasks import TASKS, make
-from data import example_batch
 from train import count_parameters, load_checkpoint, model_from_checkpoint
 
 GPU_DEPTHS = (1, 2, 4, 8, 12, 16, 20, 24, 28, 30)  # tried in turn until one runs out of memory
@@ -74,9 +71,9 @@ def state_bytes(params) -> tuple:
 
 def memory_plan(peak1: int, peak2: int, block: tuple, other: tuple, depth: int,
                 shards: int = SHARDS) -> dict:
-    """A step's peak memory at `depth` blocks from its peaks at depths 1 and 2 (bytes), and
-    over `shards` GPUs as train.py --fsdp shards it: the state_bytes of each block and of the
-    other modules but the VAE divided, the activations not."""
+    """A step's peak memory at `depth` blocks from its peaks at depths 1 and 2 (bytes), and over
+    `shards` GPUs as train.py --fsdp shards it: the state_bytes of the blocks and the other
+    modules but the VAE divided, the activations not."""
     per_block = peak2 - peak1
     fixed = peak1 - per_block
     unsharded = fixed + depth * per_block
@@ -127,13 +124,12 @@ def policy_stats(cfg, device, amp, repeats: int) -> dict:
            "tactile_prev": batch["tactile_prev"], "state": batch["state"][:, block - 1],
            "text_tokens": batch["text_tokens"]}
     noise = model.noise(1, generator=torch.Generator().manual_seed(0))
-
     from test_all import uncached_sample  # the reference the cache is tested against
 
-    def call(use_cache: bool):
+    def call(cached: bool):
         with amp:
-            sample = model.sample if use_cache else functools.partial(uncached_sample, model)
-            return sample(obs, block, noise=noise)["action"]
+            return (model.sample(obs, block, noise=noise) if cached
+                    else uncached_sample(model, obs, block, noise=noise))["action"]
 
     return dict(block=block, cached_ms=median_ms(lambda: call(True), repeats, device),
                 plain_ms=median_ms(lambda: call(False), repeats, device),
@@ -156,13 +152,13 @@ def attention_stats(mask, cfg, device, dtype, repeats: int) -> dict:
 
 def model_report(preset: str, device, dtype, depths=None, batch_size: int = 1,
                  repeats: int = 10) -> dict:
-    """Prints and returns: the training step (grad_checkpoint on CUDA, as train.py's) at each of
-    `depths` (default: the preset's) until one runs out of memory, on CUDA the memory at the
-    preset's depth from depths 1 and 2; the policy call and attention at the preset's depth."""
+    """Prints and returns: the training step at each of `depths` (default: the preset's) until
+    one runs out of memory, on CUDA the memory at the preset's depth from depths 1 and 2, and
+    the policy call and attention at the preset's depth. Checkpointing on CUDA, as train.py."""
     cfg = Config.preset(preset, grad_checkpoint=device.type == "cuda")
     amp = torch.autocast(device.type, dtype=dtype, enabled=dtype != torch.float32)
     with torch.device("meta"):
-        meta = TactileWAM(cfg)  # its index tables and mask stay real
+        meta = TactileWAM(cfg)  # its index tables (layout, allowed-matrix) stay real
     n = 8192 if device.type == "cuda" else 1024
     x, y = (torch.randn(n, n, dtype=dtype, device=device) for _ in range(2))
     peak = 2 * n**3 / (median_ms(lambda: x @ y, repeats, device) / 1000)
@@ -226,8 +222,7 @@ def speed(steps):
     """Control steps/s with physics, both pads and both camera views, one process."""
     for size in ((32, 64), (160, 320)):  # (H, W): tiny's, the paper's
         for name in TASKS:
-            env = make(name, rgb_size=size, tactile_size=size)
-            rng = np.random.default_rng(0)
+            env, rng = make(name, rgb_size=size, tactile_size=size), np.random.default_rng(0)
             env.reset(seed=0)
             t0 = time.perf_counter()
             for i in range(steps):
@@ -438,8 +433,7 @@ def main(argv=None):
         if not os.path.exists(path):
             p.error(f"argument --latents: no such checkpoint: {path!r}")
     if a.command == "gpu" and not torch.cuda.is_available():
-        p.error("gpu needs a CUDA device, and torch sees none (torch.cuda.is_available() is "
-                "False); `python bench.py model` gives the same report on this CPU")
+        p.error("gpu needs a CUDA device and torch sees none; bench.py model reports the CPU")
     torch.set_num_threads(a.threads)
     if a.command == "model":
         model_report("tiny", torch.device("cpu"), torch.float32, None, a.batch_size, a.repeats)
