@@ -143,16 +143,16 @@ def logit_mask(layout: TokenLayout, allowed: torch.Tensor,
 
 def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor,
            backend: str = "sdpa") -> torch.Tensor:
-    """q, k, v: (B, H, N, d); mask: additive (B or 1, 1 or H, Nq, Nk) -> (B, H, Nq, d). `sdpa` is
-    the reference path; `flex` (CUDA) adds the same mask as a FlexAttention score_mod."""
+    """q, k, v: (B, H, N, d); mask: logit_mask's (B or 1, 1, Nq, Nk) -> (B, H, Nq, d). `sdpa` is
+    the reference path; `flex` (CUDA) adds the same mask as a FlexAttention score_mod, run
+    uncompiled (it materialises the scores: a check of the numerics, not a fast path)."""
     if backend == "sdpa":
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask.to(q.dtype))
     from torch.nn.attention.flex_attention import flex_attention
 
-    table = mask.expand(q.shape[0], mask.shape[1], -1, -1).to(q.dtype)  # (B, 1 or H, Nq, Nk)
-    per_head = table.shape[1] > 1
+    table = mask.expand(q.shape[0], -1, -1, -1)[:, 0].to(q.dtype)  # (B, Nq, Nk), every head
 
     def score_mod(score, b, h, q_idx, kv_idx):
-        return score + table[b, h if per_head else 0, q_idx, kv_idx]
+        return score + table[b, q_idx, kv_idx]
 
     return flex_attention(q, k, v, score_mod=score_mod)

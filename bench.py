@@ -53,8 +53,8 @@ def fresh_model(cfg, device):
     """A TactileWAM on `device` with a frozen VAE and no all-zero tensors: adaLN-zero and the
     zeroed output layers would make any path of a new model return its input noise."""
     torch.manual_seed(0)
-    with device:
-        model = TactileWAM(cfg)
+    with device:  # the weights are made there; .to() moves the CPU-built index tables
+        model = TactileWAM(cfg).to(device)
     model.vae.freeze()
     with torch.no_grad():
         for p in model.parameters():

@@ -156,7 +156,6 @@ class Windows:
 
     def __init__(self, episodes: list, cfg: Config, stats: dict, text_len: int):
         self.cfg, self.episodes = cfg, episodes
-        self.stride = cfg.stride
         self.index = [(e, t) for e, ep in enumerate(episodes) for t in range(len(ep["action"]))]
         self.stats = {k: torch.as_tensor(v) for k, v in stats.items()}
         self.texts = tokenize([str(ep["instruction"]) for ep in episodes], text_len)
@@ -167,7 +166,7 @@ class Windows:
 
     def _steps(self, t: int) -> np.ndarray:
         """The control steps of a window's frames, one every `stride` from t."""
-        return t + self.stride * np.arange(self.cfg.frames)
+        return t + self.cfg.stride * np.arange(self.cfg.frames)
 
     def frame_valid(self) -> torch.Tensor:
         """(windows, frames) bool: the frame lies inside its episode (batch()'s frame_valid)."""
@@ -179,12 +178,12 @@ class Windows:
         n_obs, n_act = len(ep["rgb"]), len(ep["action"])
         steps = self._steps(t)
         frames = np.minimum(steps, n_obs - 1)
-        prev = max(t - self.stride * cfg.frames_per_block, 0)
+        prev = max(t - cfg.stride * cfg.frames_per_block, 0)
         acts = t + np.arange(cfg.actions)
         valid = acts < n_act
         action = np.where(valid[:, None], ep["action"][np.minimum(acts, n_act - 1)], 0)
         mask = valid[:, None] & ep["action_mask"][None]
-        anchors = np.minimum(t + self.stride * cfg.frames_per_block * np.arange(cfg.blocks),
+        anchors = np.minimum(t + cfg.stride * cfg.frames_per_block * np.arange(cfg.blocks),
                              n_obs - 1)
 
         def img(x):

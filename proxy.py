@@ -65,7 +65,7 @@ def predicted_proxy(vae, zt: torch.Tensor, x0_hat: torch.Tensor, blocks: int,
     (B, z, C L, h, w). Block c is decoded after the observed latents of blocks < c, so its
     first transition starts at the (decoded) observed anchor I_{u_c}, as teacher forcing
     conditions it. The observed past is decoded once without gradient; every block's
-    prediction then continues from its anchor's context in one batched call (rows c B + b).
+    prediction then continues from its anchor's context in one batched call (rows (c - 1) B + b).
     """
     lpb, n, b = latents_per_block, 4 * latents_per_block, zt.shape[0]
     with torch.no_grad():

@@ -478,7 +478,17 @@ def left_out(record):
         return f"{commit}: not in SAME_LOSSES"
     if record["variant"] not in VARIANT_ORDER:
         return f"{record['variant']}: not a variant today"
+    if not is_the_recipe(record.get("recipe") or {}):
+        return "not the default recipe"
     return None
+
+
+def is_the_recipe(recipe: dict) -> bool:
+    """Whether a record's recipe (one_run's `recipe`) is train.py's tiny default: the records
+    before d446dc6 named the normalised proxy with --set, which is the default since."""
+    default = train.TRAIN_DEFAULTS["tiny"]
+    return (all(recipe.get(k) == v for k, v in default.items())
+            and recipe.get("set") in ([], ["proxy_normalized=True"]))
 
 
 def seed_counts(runs, split, seeds):

@@ -71,7 +71,8 @@ class Config:
     # The training recipe, the same for every variant with touch (chosen on validation seeds).
     lambda_tactile: float = 0.1  # lambda_tau of eq:total_loss; the paper gives no value
     lambda_proxy: float = 0.05  # eq:force_loss
-    touch_dropout: float = 0.1  # P(a sample's touch history is hidden), N0-TWAM's p = 0.1
+    touch_dropout: float = 0.1  # not in the paper: P(a sample's touch history is hidden), the
+    # p = 0.1 of N0-TWAM's tactile dropout
     touch_warmup: float = 1.0  # not in the paper: the first fraction of training, over which
     # that P falls linearly from 1 to touch_dropout (the camera learns first)
     # touch-aware bias (eq:force_score, eq:bias_map): the paper gives no values; these suit the
@@ -593,17 +594,17 @@ class WanDiT(nn.Module):
     def embed_tokens(self, layout: attn.TokenLayout, inputs: dict, t: torch.Tensor):
         """The tokens (B, N, D) of `layout` from latents, actions and states named by INPUT_KEYS;
         t: (B, N) noise levels."""
-        def touch(lat):  # 2x2 patches of 4 z values, a linear layer, the modality embedding
+        def tactile(lat):  # 2x2 patches of 4 z values, a linear layer, the modality embedding
             return self.tactile_embedding(patchify(lat)) + self.tactile_modality
 
         def history(lat):  # a sample whose `touch_keep` (B,) is False: the no-contact token
-            x, keep = touch(lat), inputs.get("touch_keep")
+            x, keep = tactile(lat), inputs.get("touch_keep")
             if keep is None:
                 return x
             return torch.where(keep[:, None, None], x, self.no_contact.to(x.dtype))
 
         embed = {attn.VIDEO: lambda lat: self.patch_embedding(lat).flatten(2).transpose(1, 2),
-                 attn.TACTILE_HISTORY: history, attn.FUTURE_TACTILE: touch,
+                 attn.TACTILE_HISTORY: history, attn.FUTURE_TACTILE: tactile,
                  attn.STATE: self.state_embedding}
         return torch.cat([self.embed_action(inputs["action"], t[:, span]) if g == attn.ACTION
                           else embed[g](inputs[INPUT_KEYS[g, clean]])
@@ -692,7 +693,7 @@ class TactileWAM(WanDiT):
         """eq:appendix_flow_training's random draws of a training batch (CPU): a level per
         block (B, C), the noises of video, action and touch, and touch dropout's `touch_keep`
         (B,) at `progress`, the fraction of training done. generator: one, or
-        train.noise_streams(); drawn apart from loss(), so data-parallel ranks slice them."""
+        train.draw_streams(); drawn apart from loss(), so data-parallel ranks slice them."""
         streams = generator if isinstance(generator, dict) else defaultdict(lambda: generator)
         cfg = self.cfg
         draws = {"level": torch.randint(0, cfg.train_levels, (batch_size, cfg.blocks),
@@ -805,10 +806,10 @@ class TactileWAM(WanDiT):
         """sequence(now=block) on the model's device, built once per block."""
         if not 1 <= block <= self.cfg.blocks:
             raise ValueError(f"block must be in 1..{self.cfg.blocks}, got {block=}")
-        if block not in self.sampling:
-            layout, allowed, rope = self.sequence(now=block)
-            self.sampling[block] = layout, allowed.to(self.device), rope.to(self.device)
-        return self.sampling[block]
+        if block not in self.sampling:  # kept on the CPU, so the model may move later
+            self.sampling[block] = self.sequence(now=block)
+        layout, allowed, rope = self.sampling[block]
+        return layout, allowed.to(self.device), rope.to(self.device)
 
     def observed_past(self, obs: dict, block: int) -> tuple:
         """The clean past's latents {clean_video, clean_tactile}, and b_c (B, C) of blocks
@@ -844,6 +845,7 @@ class TactileWAM(WanDiT):
                              text_kv, rope, mask, caches)
             x = {k: euler_step(x[k], v[k], s, s_next) for k in x}
         return x
+
 
 def total_loss(losses: dict, cfg: Config) -> tuple:
     """eq:total_loss: L_video + L_action + lambda_tau L_tau + lambda_proxy L_proxy -> (the loss,

@@ -229,9 +229,6 @@ def test_flex_attention_matches_sdpa():
     except Exception as err:  # FlexAttention needs a compiler toolchain on some CPUs
         pytest.skip(f"FlexAttention unavailable here: {err}")
     torch.testing.assert_close(flex, attn.attend(q, k, v, mask, "sdpa"), atol=1e-5, rtol=1e-5)
-    per_head = mask + torch.tensor([-1.0, -3.0])[:, None, None]  # a mask of its own per head
-    torch.testing.assert_close(attn.attend(q, k, v, per_head, "flex"),
-                               attn.attend(q, k, v, per_head, "sdpa"), atol=1e-5, rtol=1e-5)
 
 def test_patch_order_is_wans():
     lat = torch.randn(2, 5, 3, 4, 6)
@@ -416,11 +413,9 @@ def test_config_errors_name_the_field():
         Config.preset("tiny", image_size=(30, 64))
     with pytest.raises(ValueError, match="actions_per_block must be a multiple"):
         Config.preset("tiny", actions_per_block=6)  # 4 frames a block: 1.5 actions a frame
-    with pytest.raises(TypeError, match="state_in_actions"):  # options tried, not adopted
-        Config.preset("tiny", state_in_actions=True)
 
 
-def test_variants_are_the_papers_and_the_remedies():
+def test_variants_are_the_papers_and_share_one_recipe():
     assert set(VARIANTS) == {"rgb", "naive", "videoclean", "full", "no_videoclean", "force_only",
                              "bias_only"}
     with pytest.raises(TypeError):  # keywords only: Variant(True, True) says nothing
@@ -780,16 +775,28 @@ print(json.dumps(out))
 DFA10B9_LOSSES = {
     "rgb/eval": dict(loss=2.673602819442749, video=1.8318835496902466, action=0.8417192697525024),
     "rgb/train": dict(loss=2.673602819442749, video=1.8318835496902466, action=0.8417192697525024),
-    "naive/eval": dict(loss=2.7670514583587646, video=1.8059923648834229, action=0.836258053779602, tactile=1.2480087280273438),
-    "naive/train": dict(loss=2.715244770050049, video=1.781665563583374, action=0.8079938292503357, tactile=1.2558540105819702),
-    "videoclean/eval": dict(loss=2.7838172912597656, video=1.8263380527496338, action=0.8335296511650085, tactile=1.239494800567627),
-    "videoclean/train": dict(loss=2.770116090774536, video=1.823096513748169, action=0.8219283819198608, tactile=1.250913381576538),
-    "full/eval": dict(loss=3.941103219985962, video=1.8238773345947266, action=0.8425863981246948, tactile=1.2389204502105713, proxy=23.01494598388672),
-    "full/train": dict(loss=3.9259705543518066, video=1.8220577239990234, action=0.8282837867736816, tactile=1.2502119541168213, proxy=23.012157440185547),
-    "force_only/eval": dict(loss=3.934683322906494, video=1.8263380527496338, action=0.8335296511650085, tactile=1.239494800567627, proxy=23.017316818237305),
-    "force_only/train": dict(loss=3.9208521842956543, video=1.823096513748169, action=0.8219283819198608, tactile=1.250913381576538, proxy=23.014720916748047),
-    "bias_only/eval": dict(loss=2.790355920791626, video=1.8238773345947266, action=0.8425863981246948, tactile=1.2389204502105713),
-    "bias_only/train": dict(loss=2.775362730026245, video=1.8220577239990234, action=0.8282837867736816, tactile=1.2502119541168213),
+    "naive/eval": dict(loss=2.7670514583587646, video=1.8059923648834229, action=0.836258053779602,
+                       tactile=1.2480087280273438),
+    "naive/train": dict(loss=2.715244770050049, video=1.781665563583374, action=0.8079938292503357,
+                        tactile=1.2558540105819702),
+    "videoclean/eval": dict(loss=2.7838172912597656, video=1.8263380527496338,
+                            action=0.8335296511650085, tactile=1.239494800567627),
+    "videoclean/train": dict(loss=2.770116090774536, video=1.823096513748169,
+                             action=0.8219283819198608, tactile=1.250913381576538),
+    "full/eval": dict(loss=3.941103219985962, video=1.8238773345947266, action=0.8425863981246948,
+                      tactile=1.2389204502105713, proxy=23.01494598388672),
+    "full/train": dict(loss=3.9259705543518066, video=1.8220577239990234, action=0.8282837867736816,
+                       tactile=1.2502119541168213, proxy=23.012157440185547),
+    "force_only/eval": dict(loss=3.934683322906494, video=1.8263380527496338,
+                            action=0.8335296511650085, tactile=1.239494800567627,
+                            proxy=23.017316818237305),
+    "force_only/train": dict(loss=3.9208521842956543, video=1.823096513748169,
+                             action=0.8219283819198608, tactile=1.250913381576538,
+                             proxy=23.014720916748047),
+    "bias_only/eval": dict(loss=2.790355920791626, video=1.8238773345947266,
+                           action=0.8425863981246948, tactile=1.2389204502105713),
+    "bias_only/train": dict(loss=2.775362730026245, video=1.8220577239990234,
+                            action=0.8282837867736816, tactile=1.2502119541168213),
 }
 
 
@@ -808,13 +815,24 @@ def test_the_recipes_losses_are_those_of_dfa10b9():
         k: pytest.approx(v, rel=1e-5) for k, v in DFA10B9_LOSSES.items()}
 
 
-def test_every_counted_record_names_a_commit_with_todays_losses():
+def test_a_checkpoint_of_options_that_left_is_refused_by_name(tmp_path):
+    import train
+
+    cfg = dataclasses.asdict(Config.preset("tiny"))
+    path = tmp_path / "old.pt"
+    for config in ({**cfg, "proxy_samples": 0}, {**cfg, "variant": "camera_first"}):
+        torch.save({"model": {}, "config": config}, path)
+        with pytest.raises(ValueError, match="left the code.*(proxy_samples|camera_first)"):
+            train.load_checkpoint(str(path))
+
+
+def test_every_record_in_results_runs_is_counted():
     import reproduce
 
     for path in sorted(glob.glob(os.path.join(reproduce.RESULTS_DIR, "runs", "*.json"))):
         with open(path) as f:
-            commit = json.load(f)["commit"]
-        assert commit in reproduce.SAME_LOSSES, path  # a dirty one never is
+            record = json.load(f)
+        assert reproduce.left_out(record) is None, path  # others go to results/superseded/
 
 
 @pytest.mark.parametrize("commit", __import__("reproduce").SAME_LOSSES)
@@ -823,8 +841,8 @@ def test_a_record_commit_gives_todays_losses(commit, tmp_path):
     import subprocess
 
     here = os.path.dirname(os.path.abspath(__file__))
-    files = ["tactile_wam.py", "attention.py", "proxy.py", "train.py"]
-    archive = subprocess.run(["git", "-C", here, "archive", commit, *files], capture_output=True)
+    archive = subprocess.run(["git", "-C", here, "archive", commit, "--", "*.py"],
+                             capture_output=True)  # the commit's code alone
     if archive.returncode:
         pytest.skip(f"commit {commit} is not in this clone's history")
     subprocess.run(["tar", "-x", "-C", str(tmp_path)], input=archive.stdout, check=True)
@@ -886,7 +904,7 @@ def test_sampled_actions_are_those_of_dfa10b9(variant):
 @pytest.mark.parametrize("variant, digest", [
     ("full", "e8896741b46f18a54c1469315090be22081d0b0b"),
     ("rgb", "837838d386f9f1d9330e08f9d80ea59d7f4573ab")])
-def test_checkpoint_keys_are_those_of_e5ff1a1(variant, digest):
+def test_state_dict_keys_are_those_of_e5ff1a1_and_two_since(variant, digest):
     # SHA-1 of the state dict's names and shapes, in order, as the model of e5ff1a1 made them.
     sd = TactileWAM(Config.preset("tiny", variant=variant)).state_dict()
     added = {"proxy_scale", "no_contact"} if variant == "full" else set()  # the keys since
@@ -959,11 +977,11 @@ def test_a_dropped_samples_touch_history_is_the_no_contact_token():
 
 
 def test_touch_dropout_draws_from_its_own_stream_and_trains_only():
-    from train import draw_step, noise_streams
+    from train import draw_step, draw_streams
 
     plain = TactileWAM(Config.preset("tiny", touch_dropout=0.0, touch_warmup=0.0))
     dropped = TactileWAM(Config.preset("tiny", touch_dropout=0.2, touch_warmup=0.0))
-    a, b = noise_streams(0), noise_streams(0)
+    a, b = draw_streams(0), draw_streams(0)
     for _ in range(3):  # every later step's draws too, not only the first
         (ia, na), (ib, nb) = draw_step(a, plain, 100, 512), draw_step(b, dropped, 100, 512)
         assert ia == ib and set(nb) - set(na) == {"touch_keep"}
@@ -986,14 +1004,14 @@ def test_touch_dropout_draws_from_its_own_stream_and_trains_only():
 
 
 def test_touch_warmup_hides_all_touch_first_then_falls_linearly_to_touch_dropout():
-    from train import draw_step, noise_streams
+    from train import draw_step, draw_streams
 
     cfg = Config.preset("tiny", touch_dropout=0.1, touch_warmup=0.5)
     assert [cfg.touch_hidden_at(p) for p in (0, 0.25, 0.5, 0.9)] == pytest.approx(
         [1, 0.55, 0.1, 0.1])
     model, keeps = TactileWAM(cfg), []
     for progress in (0, 0.25, 0.5, 1):  # the same draws, read against each step's P
-        keep = draw_step(noise_streams(0), model, 100, 4096, progress)[1]["touch_keep"]
+        keep = draw_step(draw_streams(0), model, 100, 4096, progress)[1]["touch_keep"]
         keeps.append(keep)
     assert not keeps[0].any() and torch.equal(keeps[2], keeps[3])
     assert 0.42 < keeps[1].float().mean() < 0.48 and 0.88 < keeps[2].float().mean() < 0.92
@@ -1509,11 +1527,11 @@ def test_eval_and_model_from_checkpoint_default_to_the_same_weights():
 def test_paired_ablations_draw_the_same_batches_and_noise():
     import train
 
-    from train import noise_streams
+    from train import draw_streams
 
     draws = {}
     for variant in ("rgb", "full"):
-        model, streams = TactileWAM(Config.preset("tiny", variant=variant)), noise_streams(42)
+        model, streams = TactileWAM(Config.preset("tiny", variant=variant)), draw_streams(42)
         draws[variant] = [train.draw_step(streams, model, 1000, 8) for _ in range(4)]
     for (idx_rgb, n_rgb), (idx_full, n_full) in zip(draws["rgb"], draws["full"]):
         assert idx_rgb == idx_full
@@ -2215,6 +2233,7 @@ def test_paired_bootstrap_resamples_training_seeds_then_their_trials():
 def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
     """The sweep's CI mode: one task, rgb and full, a few steps; a rerun skips finished runs."""
     import reproduce
+    import train
 
     args = ["--small", "--results", "res", "--report-to", "RESULTS.md"]
     assert reproduce.main(args) == 0
@@ -2225,9 +2244,10 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
     assert records["full"]["commit"] == reproduce.code_commit()
     text = (workdir / "RESULTS.md").read_text()
     assert "Left out (2): peg-full-s42 (" in text  # this commit is none of SAME_LOSSES
-    for r in records.values():  # stand in for records of a commit that counts
+    default = {**train.TRAIN_DEFAULTS["tiny"], "set": []}
+    for r in records.values():  # stand in for records of a commit and recipe that count
         with open(reproduce.record_path("peg", r["variant"], 42, "res"), "w") as f:
-            json.dump(r | {"commit": reproduce.SAME_LOSSES[-1]}, f)
+            json.dump(r | {"commit": reproduce.SAME_LOSSES[-1], "recipe": default}, f)
     text = reproduce.report("res", "RESULTS.md")
     j, k = sum(records["rgb"]["eval"]), sum(records["full"]["eval"])
     assert (f"| peg | {j} / - / - of 2 ({j} / 2) | - / - / - | - / - / - | "
@@ -2270,13 +2290,15 @@ def test_reproduce_small_mode_runs_reports_and_resumes(workdir):
     np.testing.assert_allclose(latents["touch latent"][0, 1], z.flatten(), rtol=1e-5, atol=1e-6)
 
 
-def _record(root, task, variant, seed, ok, validation, commit="d446dc6"):
+def _record(root, task, variant, seed, ok, validation, commit="d446dc6", **recipe):
     """A run record of reproduce.py's format, as far as the report reads it."""
     import reproduce
+    import train
 
     os.makedirs(os.path.join(root, "runs"), exist_ok=True)
     with open(reproduce.record_path(task, variant, seed, root), "w") as f:
         json.dump({"task": task, "variant": variant, "seed": seed, "commit": commit,
+                   "recipe": {**train.TRAIN_DEFAULTS["tiny"], "set": [], **recipe},
                    "eval": [bool(x) for x in ok], "validation": [bool(x) for x in validation]}, f)
 
 
@@ -2318,6 +2340,7 @@ def test_report_is_the_same_bytes_from_any_clone_and_counts_only_same_losses(wor
     _record("a/results", "peg", "full", 44, ok(1, 2), ok(0, 1, 2))
     _record("a/results", "peg", "full", 43, ok(0), ok(), commit="50adc71")  # other losses
     _record("a/results", "lift", "rgb", 43, ok(0), ok(), commit="d446dc6+dirty")
+    _record("a/results", "lift", "rgb", 44, ok(0), ok(), steps=12000)  # another recipe
     _record("a/results", "usb", "rgb", 42, ok(), np.arange(50) < 2)
     _record("a/results", "usb", "full", 42, ok(1), np.arange(50) < 3)
     shutil.copytree("a", "b")
@@ -2328,8 +2351,8 @@ def test_report_is_the_same_bytes_from_any_clone_and_counts_only_same_losses(wor
         texts.append((workdir / clone / "RESULTS.md").read_bytes())
     assert texts[0] == texts[1]
     lines = texts[0].decode().splitlines()
-    assert ("Left out (2): lift-rgb-s43 (d446dc6+dirty: uncommitted code), peg-full-s43 "
-            "(50adc71: not in SAME_LOSSES).") in lines
+    assert ("Left out (3): lift-rgb-s43 (d446dc6+dirty: uncommitted code), lift-rgb-s44 (not "
+            "the default recipe), peg-full-s43 (50adc71: not in SAME_LOSSES).") in lines
     evaluation, validation = [line for line in lines if line.startswith("| peg |")][:2]
     assert evaluation.startswith("| peg | 1 / - / 3 of 4 (4 / 8) | - / - / - | - / - / - | "
                                  "4 / - / 2 of 4 (6 / 8) |")

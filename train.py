@@ -17,7 +17,7 @@ import math
 import os
 import pickle
 import time
-from dataclasses import asdict
+from dataclasses import asdict, fields
 
 import numpy as np
 import torch
@@ -47,18 +47,18 @@ def log0(*args):
         print(*args, flush=True)
 
 
-NOISE_STREAMS = ("index", "level", "video", "tactile", "action")
+DRAW_STREAMS = ("index", "level", "video", "tactile", "action")
 
 
-def noise_streams(seed: int) -> dict:
+def draw_streams(seed: int) -> dict:
     """One generator per random draw of training: batch indices, noise levels, each noise.
 
     Separate streams make variants with and without touch, trained with one seed, see the same
     samples in the same order with the same levels and video and action noise (paired
     ablations); a single generator would shift every draw after the first tactile noise.
     """
-    streams = {name: torch.Generator().manual_seed(seed * len(NOISE_STREAMS) + i)
-               for i, name in enumerate(NOISE_STREAMS)}
+    streams = {name: torch.Generator().manual_seed(seed * len(DRAW_STREAMS) + i)
+               for i, name in enumerate(DRAW_STREAMS)}
     # touch dropout's draws, seeded apart so the five streams above keep their seeds.
     return {**streams, "touch": torch.Generator().manual_seed((1 << 40) + seed)}
 
@@ -77,6 +77,12 @@ def load_checkpoint(path: str, cfg: Config | None = None) -> dict:
                          f"{err}); delete it or train again") from err
     if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
         raise ValueError(f"checkpoint {path} has no model/config entries: not a Tactile-WAM run")
+    variant = ckpt["config"].get("variant", "full")
+    gone = sorted(set(ckpt["config"]) - {f.name for f in fields(Config)})
+    if gone or variant not in VARIANTS:
+        raise ValueError(f"checkpoint {path} was saved with options or a variant that have left "
+                         f"the code ({gone or variant}); load it at the commit that made it "
+                         f"(its record's `commit`, d446dc6 or earlier)")
     if cfg is not None:
         want = asdict(cfg)
         diff = {k: (v, want.get(k)) for k, v in ckpt["config"].items()
@@ -222,7 +228,7 @@ def pretrain_vae(model: TactileWAM, episodes: list, steps: int, path: str, seed:
 
 def draw_step(streams: dict, model: TactileWAM, n_windows: int, batch_size: int,
               progress: float = 1.0) -> tuple:
-    """One step's window indices and noise from separate streams (see noise_streams), a fraction
+    """One step's window indices and draws from separate streams (see draw_streams), a fraction
     `progress` of the way through training."""
     indices = torch.randint(n_windows, (batch_size,), generator=streams["index"]).tolist()
     return indices, model.draws(batch_size, streams, progress=progress)
@@ -599,13 +605,15 @@ def main(argv=None):
     stats, data = training_windows(model, episodes)
     train_model, opt, sched, ema, fsdp = distributed_optimizer(model, args, world, device)
     trainable = [p for p in model.parameters() if p.requires_grad]
-    streams = noise_streams(args.seed)  # batches and noise, saved for --resume
+    streams = draw_streams(args.seed)  # batches and draws, saved for --resume
     step, history = 0, []
     # runs/<name>/ appears with the first log row: a run without ckpt.pt is not one to load.
     run_dir = os.path.join(RUN_DIR, args.name)
     ckpt_path, log_path = os.path.join(run_dir, "ckpt.pt"), os.path.join(run_dir, "log.jsonl")
     if resumed:
         load_training_state(model, opt, ema, resumed, fsdp)
+        for key in ("model", "ema", "optimizer"):  # not held through the run (GBs at full)
+            del resumed[key]
         sched.load_state_dict(resumed["scheduler"])
         for name, state in resumed["generators"].items():
             streams[name].set_state(state)
