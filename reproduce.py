@@ -1,7 +1,7 @@
 """Reproduce the paper's ablations (Tables 1-3, Sec. 5) at tiny scale: one resumable sweep.
 
     python reproduce.py                     # 2 hours of the sweep in priority order, the report
-    python reproduce.py --budget-min 0      # the whole plan (about 20 hours here)
+    python reproduce.py --budget-min 0      # the whole ladder (66 runs, about 8 hours here)
     python reproduce.py report              # RESULTS.md and figures from what has finished
     python reproduce.py touch-ablation      # the touch runs again, their touch frozen or swapped
     python reproduce.py --small             # a task, two variants, a few steps (the test)
