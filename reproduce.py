@@ -212,7 +212,7 @@ def agreements(tasks, opts):
                 print(f"skipped {out}: needs {', '.join(ckpts)}", flush=True)
                 continue
             write_json(out, agreement(task, seed, opts.windows, suffix=opts.suffix,
-                                      variants=ladder))
+                                      variants=ladder) | {"commit": code_commit()})
             print(f"wrote {out}", flush=True)
 
 
@@ -346,7 +346,7 @@ def misalignment_once(tasks, opts):
     out = os.path.join(opts.results, "misalignment.json")
     if not os.path.exists(out):
         write_json(out, misalignment(tasks, opts.frame_pairs, episodes=opts.demo_episodes,
-                                     out_dir=opts.results))
+                                     out_dir=opts.results) | {"commit": code_commit()})
         print(f"wrote {out}", flush=True)
 
 
@@ -585,7 +585,8 @@ def agreement_lines(a) -> list:
     lines = ["", f"VideoClean agreement on `{a['task']}`, training seed {a['seed']}: predicted "
              f"future frames against the `rgb` model's and against the ground truth, "
              f"{a['windows']} held-out windows, the same noise for every model; horizons 1-"
-             f"{a['horizons']} (control steps ahead).", "",
+             f"{a['horizons']} (control steps ahead); measured at "
+             f"{a.get('commit', 'an unnamed commit')}.", "",
              "| model | against | MSE by horizon (x 1e-3) | PSNR (dB) | SSIM |",
              "|---|---|---|---|---|"]
     for key, sc in a["scores"].items():
@@ -621,8 +622,9 @@ def misalignment_lines(root) -> list:
         return []
     m = read_json(path)
     lines = ["", f"Pixel-contact misalignment: {m['pairs']} consecutive frame pairs of demos "
-             f"({', '.join(m['tasks'])}); correlation with the simulator's contact change "
-             f"(Pearson / Spearman). Figure: `{m['figure']}`.", "",
+             f"({', '.join(m['tasks'])}), measured at {m.get('commit', 'an unnamed commit')}; "
+             f"correlation with the simulator's contact change (Pearson / Spearman). Figure: "
+             f"`{m['figure']}`.", "",
              "| contact change | RGB pixel change | norm of Phi |", "|---|---|---|"]
     for key, c in m.items():
         if isinstance(c, dict):
