@@ -721,8 +721,8 @@ class TactileWAM(WanDiT):
         denoiser, the flow-matching losses, the proxy loss."""
         b = batch["video"].shape[0]
         draws = {k: v.to(self.device) for k, v in (draws or self.draws(b, generator)).items()}
-        inputs, targets, touch = self.noisy_inputs(batch, draws)
         sigma = self.schedule.sigmas[draws["level"]]  # (B, C)
+        inputs, targets, touch = self.noisy_inputs(batch, draws, sigma)
         bias = touch.get("touch_bias") if self.cfg.parts.touch_bias else None
         v = self.denoise(self.layout, inputs, self.layout.levels(sigma * self.cfg.train_levels),
                          self.text_context(batch["text_tokens"].to(self.device)), self.rope,
@@ -734,13 +734,12 @@ class TactileWAM(WanDiT):
             losses["proxy"] = self.proxy_term(inputs["tactile"], v["tactile"], sigma, touch)
         return total_loss(losses, self.cfg)
 
-    def noisy_inputs(self, batch: dict, draws: dict) -> tuple:
-        """eq:flow_path with one level per causal block, shared by its video, touch and actions.
-        Returns the denoiser's inputs, the targets {name: (x0, valid)} and the observed touch
+    def noisy_inputs(self, batch: dict, draws: dict, sigma: torch.Tensor) -> tuple:
+        """eq:flow_path with one level per causal block, sigma (B, C), shared by its video,
+        touch and actions. Returns the denoiser's inputs, the targets {name: (x0, valid)} and the observed touch
         (F* `tactile_proxy`, b_c `touch_bias`, the latents `zt`, `frame_valid`)."""
         cfg, dev, b = self.cfg, self.device, batch["video"].shape[0]
-        c, lpb, sigma = cfg.blocks, cfg.latents_per_block, self.schedule.sigmas[draws["level"]]
-        s_lat = sigma.repeat_interleave(lpb, dim=1)[:, None, :, None, None]  # (B, 1, C L, 1, 1)
+        c, lpb, s_lat = cfg.blocks, cfg.latents_per_block, self.latent_sigma(sigma)
         s_act = sigma.repeat_interleave(cfg.actions_per_block, dim=1)[..., None]  # (B, K, 1)
         frame_valid = batch.get("frame_valid", torch.ones(b, cfg.frames, dtype=torch.bool)).to(dev)
         # A future latent is valid when all 4 frames it encodes are: (B, C L, 1, 1, 1).
@@ -765,14 +764,18 @@ class TactileWAM(WanDiT):
             inputs["touch_keep"] = draws["touch_keep"]
         return inputs, targets, {**touch, "zt": zt, "frame_valid": frame_valid}
 
+    def latent_sigma(self, sigma: torch.Tensor) -> torch.Tensor:
+        """Block levels (B, C) -> each future latent's (B, 1, C L, 1, 1)."""
+        return sigma.repeat_interleave(self.cfg.latents_per_block, dim=1)[:, None, :, None, None]
+
     def proxy_term(self, x_s: torch.Tensor, v: torch.Tensor, sigma: torch.Tensor,
                    touch: dict) -> torch.Tensor:
         """eq:force_loss on eq:predicted_proxy: Phi of the decoded x0-hat against F*, each of
         Phi's six numbers over its spread on the demos (the paper is silent on Phi's scale; raw,
         it is about 1e-7 of the loss). Transition k (frame k - 1 -> k) counts if frame k does."""
         c, lpb = self.cfg.blocks, self.cfg.latents_per_block
-        s_lat = sigma.repeat_interleave(lpb, dim=1)[:, None, :, None, None]  # (B, 1, C L, 1, 1)
-        f_hat = proxy.predicted_proxy(self.vae, touch["zt"], predict_x0(x_s, v, s_lat), c, lpb)
+        x0_hat = predict_x0(x_s, v, self.latent_sigma(sigma))
+        f_hat = proxy.predicted_proxy(self.vae, touch["zt"], x0_hat, c, lpb)
         valid = touch["frame_valid"][:, 1:].unflatten(1, (c, -1))  # (B, C, n)
         return proxy.proxy_loss(f_hat / self.proxy_scale,
                                 touch["tactile_proxy"] / self.proxy_scale, valid)
