@@ -2489,6 +2489,27 @@ def test_reproduce_plan_puts_whole_ladders_first():
     assert all(v in reproduce.LADDER[t] for t, v, _ in runs)
 
 
+RUNAWAY_N = 200.0  # a pad force above this at a control step is a runaway contact
+
+
+@pytest.mark.parametrize("name", sorted(tasks.TASKS))
+def test_random_actions_give_no_nan_warning_runaway_or_stray_observation(name):
+    """The soak that bench.py's `random` ran until dfa10b9: 20 episodes of random actions."""
+    env, rng, peak = tasks.make(name), np.random.default_rng(0), 0.0
+    for seed in range(20):
+        env.reset(seed=seed)
+        done = False
+        while not done:
+            obs, _, term, trunc, info = env.step(rng.uniform(-1, 1, 7))
+            peak = max(peak, float(info["normal_force"].max()))
+            assert np.isfinite(env.data.qpos).all() and np.isfinite(obs["state"]).all(), seed
+            assert obs in env.observation_space, seed
+            done = term or trunc
+        assert not sum(w.number for w in env.data.warning), seed  # reset clears the counters
+    env.close()
+    assert 0 < peak < RUNAWAY_N
+
+
 @pytest.mark.parametrize("name", sorted(tasks.TASKS))
 def test_episodes_leave_a_learned_policy_time(name):
     """The expert succeeds with a third of the time limit to spare: a learned policy is a few
