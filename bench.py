@@ -10,6 +10,7 @@ The whole default run's wall time and peak memory: /usr/bin/time -v python train
 """
 
 import argparse
+import contextlib
 import gc
 import os
 import statistics
@@ -156,7 +157,8 @@ def model_report(preset: str, device, dtype, depths=None, batch_size: int = 1,
     one runs out of memory, on CUDA the memory at the preset's depth from depths 1 and 2, and
     the policy call and attention at the preset's depth. Checkpointing on CUDA, as train.py."""
     cfg = Config.preset(preset, grad_checkpoint=device.type == "cuda")
-    amp = torch.autocast(device.type, dtype=dtype, enabled=dtype != torch.float32)
+    amp = (torch.autocast(device.type, dtype=dtype) if dtype != torch.float32
+           else contextlib.nullcontext())  # a disabled autocast ran first calls 10-40x slower
     with torch.device("meta"):
         meta = TactileWAM(cfg)  # its index tables (layout, allowed-matrix) stay real
     n = 8192 if device.type == "cuda" else 1024
@@ -249,11 +251,9 @@ def _modality(obs, env):
 
 
 def blind_rollouts(task, episodes, seed=CERT_SEED, max_steps=None):
-    """Tactile-blind expert episodes, whose actions do not depend on the hidden answer.
-
-    Returns ({modality: (T, N, D) float32}, hidden (N, V), hidden names, categorical flags).
-    Every episode runs all max_steps, past success: an episode cut short at its success would
-    show the outcome (which depends on the hidden answer) by when it stops."""
+    """Tactile-blind expert episodes, whose actions do not depend on the hidden answer ->
+    ({modality: (T, N, D) float32}, hidden (N, V), hidden names, categorical flags). Each runs
+    all max_steps: one cut short at its success would show the outcome by when it stops."""
     env = make(task, max_steps=max_steps)
     feats, hidden = {m: [] for m in MODALITIES}, []
     for i in range(episodes):
