@@ -1,4 +1,4 @@
-"""The touch-aware proxy Phi (paper Sec. 4.5, App. B) and what is built from it.
+"""The touch-aware proxy Phi (paper Sec. 4.4, App. B) and what is built from it.
 
 Phi maps two tactile mosaics to a six-number summary of the deformation between them,
 [ux_L, uy_L, div_L, ux_R, uy_R, div_R]. It has no parameters and is differentiable, so it serves

@@ -415,6 +415,18 @@ def test_config_errors_name_the_field():
         Config.preset("tiny", actions_per_block=6)  # 4 frames a block: 1.5 actions a frame
 
 
+def test_the_documented_fill_ins_are_the_defaults():
+    """The values the README's departures table gives where the paper gives none."""
+    cfg, tiny = Config(), Config.preset("tiny")
+    assert (cfg.bias_alpha, cfg.bias_theta, cfg.bias_temperature, cfg.bias_max) == (
+        2.0, 0.002, 0.01, 2.0)
+    assert (cfg.lambda_tactile, cfg.lambda_proxy, cfg.touch_dropout, cfg.touch_warmup) == (
+        0.1, 0.05, 0.1, 1.0)
+    assert (cfg.execute, cfg.actions_per_block) == (8, 24)  # ManiFeel's
+    assert (tiny.execute, tiny.actions_per_block) == (2, 4)
+    assert (cfg.sample_steps, tiny.sample_steps, cfg.shift, tiny.shift) == (10, 8, 5.0, 1.0)
+
+
 def test_variants_are_the_papers_and_share_one_recipe():
     assert set(VARIANTS) == {"rgb", "naive", "videoclean", "full", "no_videoclean", "force_only",
                              "bias_only"}
