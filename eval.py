@@ -224,8 +224,7 @@ class WAMPolicy:
         if not 1 <= self.execute <= self.k:
             raise ValueError(f"execute must be in 1..{self.k} (actions per chunk), "
                              f"got {self.execute}")
-        self.stride = cfg.stride
-        self.span = self.stride * cfg.frames_per_block  # control steps per block
+        self.span = cfg.stride * cfg.frames_per_block  # control steps per block
         self.steps, self.decode = steps, decode
         self.noise_scale = noise_scale  # times the initial noise; 0 integrates from the mean
         self.touch = touch
@@ -271,7 +270,7 @@ class WAMPolicy:
         cfg, now = self.cfg, len(self.obs) - 1
         past = min(cfg.blocks - 1, now // self.span)  # whole blocks of clean past
         start = now - past * self.span
-        window = self.obs[start : now + 1 : self.stride]
+        window = self.obs[start : now + 1 : self.cfg.stride]
         prev = self.obs[max(start - self.span, 0)]
         m = self.model
         return past + 1, {
@@ -317,8 +316,8 @@ class WAMPolicy:
             # Phi-hat of each predicted frame against the decoded one before, as eq:predicted_proxy
             # has it; against the observed anchor, the first step measured the decoder's error.
             touch = unit(frames[1])  # (1 + n, 3, H, W)
-            self.phi_pred = np.repeat(phi(touch[:-1], touch[1:]).numpy(), self.stride, axis=0)
-        return [None if f is None else np.repeat(f[1:], self.stride, axis=0) for f in frames]
+            self.phi_pred = np.repeat(phi(touch[:-1], touch[1:]).numpy(), self.cfg.stride, axis=0)
+        return [None if f is None else np.repeat(f[1:], self.cfg.stride, axis=0) for f in frames]
 
 
 class StepPolicy:
